@@ -1,0 +1,136 @@
+"""Command-line interface: parses arguments and hands over to the library; user errors are one line."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from rdc.errors import UserError
+
+log = logging.getLogger("rdc")
+
+
+def _add_common(parser: argparse.ArgumentParser, top: bool = False) -> None:
+    # Sub-commands must not reset what was given before the command name: SUPPRESS keeps it.
+    parser.add_argument("-v", "--verbose", action="count", default=0 if top else argparse.SUPPRESS,
+                        help="more output (-v info, -vv debug and native library logs)")
+    parser.add_argument("--log", metavar="FILE", default=None if top else argparse.SUPPRESS,
+                        help="write the full log, native libraries included, to FILE")
+
+
+def _cmd_run(args) -> int:
+    from rdc.config import load_config
+    from rdc.log import native_output_to
+    from rdc.pipeline import Pipeline
+
+    pipeline = Pipeline(load_config(args.config))
+    with native_output_to(args.log):
+        ran = pipeline.run(only=args.only, start=args.start, until=args.until, force=args.force)
+    print(f"ran {len(ran)} step(s): {', '.join(ran) or 'nothing to do'}")
+    return 0
+
+
+def _cmd_status(args) -> int:
+    from rdc.config import load_config
+    from rdc.pipeline import Pipeline
+
+    pipeline = Pipeline(load_config(args.config))
+    states = pipeline.states()
+    if not states:
+        print("no steps")
+    width = max((len(s.step.name) for s in states), default=0)
+    for s in states:
+        reason = f"  ({s.reason})" if s.reason else ""
+        print(f"{s.step.name:<{width}}  {s.state}{reason}")
+    return 0
+
+
+def _cmd_steps(args) -> int:
+    from rdc.pipeline import default_steps
+
+    steps = default_steps()
+    width = max((len(s.name) for s in steps), default=0)
+    for i, step in enumerate(steps, 1):
+        print(f"{i:2d}. {step.name:<{width}}  {step.doc}")
+    return 0
+
+
+def _cmd_config(args) -> int:
+    from rdc.config import defaults_yaml, load_config
+
+    if args.defaults:
+        sys.stdout.write(defaults_yaml())
+        return 0
+    if args.check:
+        load_config(args.check)
+        print(f"{args.check}: valid")
+        return 0
+    raise UserError("rdc config: give --defaults or --check FILE")
+
+
+def _cmd_synth(args) -> int:
+    from rdc.synth.generate import generate
+
+    summary = generate(args.out, preset=args.preset, seed=args.seed)
+    print(summary)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rdc", description="Rigid Depth Constructor: depth and odometry ground truth for your scene.")
+    _add_common(parser, top=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run the pipeline steps that are stale or pending")
+    _add_common(run)
+    run.add_argument("--config", required=True, help="scene YAML file")
+    group = run.add_mutually_exclusive_group()
+    group.add_argument("--only", metavar="STEP", help="run this step alone (even when done)")
+    group.add_argument("--from", dest="start", metavar="STEP", help="start at this step")
+    run.add_argument("--until", metavar="STEP", help="stop after this step")
+    run.add_argument("--force", action="store_true", help="rerun the selected steps even when done")
+    run.set_defaults(func=_cmd_run)
+
+    status = sub.add_parser("status", help="show every step as done, stale (why) or pending")
+    _add_common(status)
+    status.add_argument("--config", required=True, help="scene YAML file")
+    status.set_defaults(func=_cmd_status)
+
+    steps = sub.add_parser("steps", help="list the pipeline steps in order")
+    _add_common(steps)
+    steps.set_defaults(func=_cmd_steps)
+
+    config = sub.add_parser("config", help="print the default config, or check a config file")
+    _add_common(config)
+    config.add_argument("--defaults", action="store_true", help="print the full commented default YAML")
+    config.add_argument("--check", metavar="FILE", help="validate FILE and report the first error")
+    config.set_defaults(func=_cmd_config)
+
+    synth = sub.add_parser("synth", help="generate a synthetic scene with exact ground truth")
+    _add_common(synth)
+    synth.add_argument("--out", required=True, help="folder to write the scene into")
+    synth.add_argument("--preset", choices=("small", "medium"), default="small")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.set_defaults(func=_cmd_synth)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rdc.log import setup_logging
+
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose, args.log)
+    try:
+        return args.func(args)
+    except UserError as exc:
+        print(f"rdc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rdc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""The scene config: one YAML file, every option declared once here with its default, type and doc.
+
+`SCHEMA` is a nested dict whose leaves are `Option`s. `load_config` merges a user's YAML over the
+defaults, validates every value and resolves paths relative to the config file.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rdc.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Option:
+    default: Any
+    type: type | tuple[type, ...]
+    doc: str
+    min: float | None = None
+    max: float | None = None
+    choices: tuple | None = None
+    nullable: bool = False
+    is_path: bool = False
+
+
+def _opt(default, type_, doc, **kw) -> Option:
+    return Option(default, type_, doc, **kw)
+
+
+SCHEMA: dict[str, Any] = {
+    "input": _opt(None, str, "input folder holding Lidar/, Pictures/ and Videos/ (relative to this file)",
+                  nullable=True, is_path=True),
+    "workspace": _opt("workspace", str, "folder for intermediate artifacts and step manifests",
+                      is_path=True),
+    "output": _opt("output", str, "folder for the exported dataset", is_path=True),
+    "crs": _opt("EPSG:2154", str, "projected CRS of the point cloud and of GPS once converted"),
+}
+
+_TYPE_NAMES = {int: "int", float: "float", str: "str", bool: "bool", list: "list", dict: "mapping"}
+
+
+def _type_name(type_) -> str:
+    types = type_ if isinstance(type_, tuple) else (type_,)
+    return " or ".join(_TYPE_NAMES.get(t, t.__name__) for t in types)
+
+
+def _check_value(key_path: str, option: Option, value: Any) -> Any:
+    if value is None:
+        if option.nullable:
+            return None
+        raise ConfigError(f"{key_path}: expected {_type_name(option.type)}, got null")
+    types = option.type if isinstance(option.type, tuple) else (option.type,)
+    if float in types and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+    if not ok:
+        raise ConfigError(f"{key_path}: expected {_type_name(option.type)}, got {value!r}")
+    if option.choices is not None and value not in option.choices:
+        choices = ", ".join(repr(c) for c in option.choices)
+        raise ConfigError(f"{key_path}: expected one of {choices}, got {value!r}")
+    if option.min is not None and value < option.min:
+        raise ConfigError(f"{key_path}: must be >= {option.min}, got {value!r}")
+    if option.max is not None and value > option.max:
+        raise ConfigError(f"{key_path}: must be <= {option.max}, got {value!r}")
+    return value
+
+
+def _merge(schema: dict, user: Any, prefix: str) -> dict:
+    if user is None:
+        user = {}
+    if not isinstance(user, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {user!r}")
+    merged = {}
+    for key in user:
+        if key not in schema:
+            where = f"{prefix}.{key}" if prefix else str(key)
+            near = difflib.get_close_matches(str(key), list(schema), n=1, cutoff=0.5)
+            hint = f" (did you mean '{near[0]}'?)" if near else ""
+            raise ConfigError(f"{where}: unknown key{hint}")
+    for key, spec in schema.items():
+        key_path = f"{prefix}.{key}" if prefix else key
+        if isinstance(spec, dict):
+            merged[key] = _merge(spec, user.get(key), key_path)
+        else:
+            merged[key] = _check_value(key_path, spec, user.get(key, spec.default))
+    return merged
+
+
+def _resolve_paths(schema: dict, values: dict, base: Path) -> None:
+    for key, spec in schema.items():
+        if isinstance(spec, dict):
+            _resolve_paths(spec, values[key], base)
+        elif spec.is_path and values[key] is not None:
+            values[key] = str((base / Path(values[key]).expanduser()).resolve())
+
+
+def validate(user: Any, base_dir: Path) -> dict:
+    """Merge `user` over the defaults, check every value and make paths absolute."""
+    values = _merge(SCHEMA, user, "")
+    _resolve_paths(SCHEMA, values, base_dir)
+    return values
+
+
+def load_config(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        user = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}:{where} not valid YAML ({getattr(exc, 'problem', exc)})") from None
+    values = validate(user, path.parent.resolve())
+    if values["input"] is None:
+        raise ConfigError("input: required, the folder holding Lidar/, Pictures/ and Videos/")
+    values["_config_path"] = str(path.resolve())
+    return values
+
+
+def section_hash(config: dict, keys: tuple[str, ...]) -> str:
+    """Digest of the config values a step depends on (dotted top-level keys)."""
+    chosen = {key: config.get(key) for key in keys}
+    text = json.dumps(chosen, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _yaml_scalar(value: Any) -> str:
+    return yaml.safe_dump(value, default_flow_style=True, width=1000).strip().removesuffix("...").strip()
+
+
+def _dump(schema: dict, indent: int, lines: list[str]) -> None:
+    pad = "  " * indent
+    for key, spec in schema.items():
+        if isinstance(spec, dict):
+            lines.append("")
+            lines.append(f"{pad}{key}:")
+            _dump(spec, indent + 1, lines)
+            continue
+        extra = []
+        if spec.choices:
+            extra.append("one of " + ", ".join(str(c) for c in spec.choices))
+        if spec.min is not None:
+            extra.append(f">= {spec.min}")
+        if spec.max is not None:
+            extra.append(f"<= {spec.max}")
+        suffix = f" [{_type_name(spec.type)}{'; ' + '; '.join(extra) if extra else ''}]"
+        lines.append(f"{pad}# {spec.doc}{suffix}")
+        lines.append(f"{pad}{key}: {_yaml_scalar(spec.default)}")
+
+
+def defaults_yaml() -> str:
+    """The full default config as commented YAML (what `rdc config --defaults` prints)."""
+    lines = ["# rdc scene config: every option with its default. Paths are relative to this file."]
+    _dump(SCHEMA, 0, lines)
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,28 @@
+"""LAS/LAZ writing (laspy). Reading every point-cloud format lives in rdc.io.pointcloud."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import laspy
+import numpy as np
+
+
+def write_las(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None, scale_m: float = 0.001,
+              crs_epsg: int | None = None) -> None:
+    """Write float64 coordinates (any magnitude) with `scale_m` quantization; rgb in [0, 1]."""
+    xyz = np.asarray(xyz, np.float64)
+    header = laspy.LasHeader(point_format=3 if rgb is not None else 1, version="1.2")
+    header.offsets = np.floor(xyz.min(axis=0))
+    header.scales = np.array([scale_m] * 3)
+    if crs_epsg is not None:
+        from pyproj import CRS
+
+        header.add_crs(CRS.from_epsg(crs_epsg))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if rgb is not None:
+        rgb16 = (np.clip(rgb, 0, 1) * 65535).astype(np.uint16)
+        las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
+        las.intensity = rgb16.mean(axis=1).astype(np.uint16)
+    las.write(str(path))

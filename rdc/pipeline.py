@@ -1,0 +1,188 @@
+"""The ordered list of steps, their done/stale/pending state, and running what needs to run."""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
+
+from rdc.config import section_hash
+from rdc.errors import UserError
+from rdc.step import Context, Step
+from rdc.workspace import Workspace, digest
+
+log = logging.getLogger("rdc.pipeline")
+
+
+def default_steps() -> list[Step]:
+    """The pipeline, in order. Steps are added here as they are implemented."""
+    from rdc.steps import ALL_STEPS
+
+    return list(ALL_STEPS)
+
+
+@dataclass
+class StepState:
+    step: Step
+    state: str  # "done", "stale" or "pending"
+    reason: str = ""
+
+
+@lru_cache(maxsize=1)
+def package_versions() -> dict[str, str]:
+    versions = {}
+    for name in ("rdc", "numpy", "scipy", "pycolmap", "open3d", "opencv-python-headless", "laspy"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return versions
+
+
+class Pipeline:
+    def __init__(self, config: dict, steps: list[Step] | None = None):
+        self.config = config
+        self.steps = default_steps() if steps is None else steps
+        self.workspace = Workspace(config["workspace"])
+        names = [s.name for s in self.steps]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate step names in {names}")
+
+    # --- dependencies ---------------------------------------------------------------------------
+    def step(self, name: str) -> Step:
+        for step in self.steps:
+            if step.name == name:
+                return step
+        raise UserError(f"unknown step '{name}'; `rdc steps` lists them: "
+                        + ", ".join(s.name for s in self.steps))
+
+    def producers(self, step: Step) -> dict[str, Step]:
+        """For each artifact the step reads, the last earlier step that writes it."""
+        index = self.steps.index(step)
+        found = {}
+        for artifact in step.reads:
+            for earlier in reversed(self.steps[:index]):
+                if artifact in earlier.writes:
+                    found[artifact] = earlier
+                    break
+        return found
+
+    def _input_digests(self, step: Step) -> dict[str, str]:
+        digests = {f"input:{rel}": digest(Path(self.config["input"]) / rel) for rel in step.inputs}
+        digests.update({artifact: digest(self.workspace.path(artifact)) for artifact in step.reads})
+        return digests
+
+    # --- state ----------------------------------------------------------------------------------
+    def states(self) -> list[StepState]:
+        states: dict[str, StepState] = {}
+        for step in self.steps:
+            states[step.name] = self._state(step, states)
+        return list(states.values())
+
+    def state(self, name: str) -> StepState:
+        return {s.step.name: s for s in self.states()}[name]
+
+    def _state(self, step: Step, known: dict[str, StepState]) -> StepState:
+        manifest = self.workspace.read_manifest(step.name)
+        if manifest is None:
+            return StepState(step, "pending")
+        if manifest.get("config_hash") != section_hash(self.config, step.config_keys):
+            changed = [k for k in step.config_keys
+                       if manifest.get("config", {}).get(k) != _jsonable(self.config.get(k))]
+            return StepState(step, "stale", f"config changed: {', '.join(changed) or 'values'}")
+        for upstream in {s.name: s for s in self.producers(step).values()}.values():
+            up_state = known[upstream.name]
+            if up_state.state != "done":
+                return StepState(step, "stale", f"upstream {upstream.name} is {up_state.state}")
+            up_manifest = self.workspace.read_manifest(upstream.name) or {}
+            if manifest.get("upstream", {}).get(upstream.name) != up_manifest.get("run_id"):
+                return StepState(step, "stale", f"upstream {upstream.name} reran")
+        recorded = manifest.get("inputs", {})
+        for key, value in self._input_digests(step).items():
+            if recorded.get(key) != value:
+                return StepState(step, "stale", f"input {key} changed")
+        for artifact in step.writes:
+            if artifact in manifest.get("outputs", []) and not self.workspace.path(artifact).exists():
+                return StepState(step, "stale", f"output {artifact} missing")
+        return StepState(step, "done")
+
+    # --- running --------------------------------------------------------------------------------
+    def select(self, only: str | None = None, start: str | None = None,
+               until: str | None = None) -> list[Step]:
+        if only:
+            return [self.step(only)]
+        names = [s.name for s in self.steps]
+        first = names.index(self.step(start).name) if start else 0
+        last = names.index(self.step(until).name) if until else len(names) - 1
+        if first > last:
+            raise UserError(f"--from {start} comes after --until {until}")
+        return self.steps[first:last + 1]
+
+    def run(self, only: str | None = None, start: str | None = None, until: str | None = None,
+            force: bool = False) -> list[str]:
+        """Run the selected steps that are stale or pending (all with `force`, `only` always)."""
+        ran = []
+        for step in self.select(only, start, until):
+            state = self.state(step.name)
+            if state.state == "done" and not force and not only:
+                log.info(f"{step.name}: done, skipped")
+                continue
+            self._check_upstream(step)
+            why = state.reason or state.state
+            log.info(f"{step.name}: running ({why})")
+            self.run_step(step)
+            ran.append(step.name)
+        return ran
+
+    def _check_upstream(self, step: Step) -> None:
+        states = {s.step.name: s for s in self.states()}
+        for upstream in {s.name for s in self.producers(step).values()}:
+            up = states[upstream]
+            if up.state == "pending":
+                raise UserError(f"{step.name} needs {upstream}, which has not run: "
+                                f"rdc run --until {upstream}")
+            if up.state == "stale":
+                log.warning(f"{step.name}: upstream {upstream} is stale ({up.reason})")
+
+    def run_step(self, step: Step) -> dict:
+        ws = self.workspace
+        ws.root.mkdir(parents=True, exist_ok=True)
+        ws.forget(step.name)
+        ws.clear_tmp(list(step.writes))
+        inputs = self._input_digests(step)
+        upstream = {s.name: (ws.read_manifest(s.name) or {}).get("run_id")
+                    for s in self.producers(step).values()}
+        ctx = Context(self.config, ws, step)
+        started = time.time()
+        try:
+            step.run(ctx)
+        except BaseException:
+            ws.clear_tmp(list(step.writes))
+            raise
+        ws.commit(list(step.writes))
+        manifest = {
+            "step": step.name,
+            "run_id": uuid.uuid4().hex,
+            "config_hash": section_hash(self.config, step.config_keys),
+            "config": {k: _jsonable(self.config.get(k)) for k in step.config_keys},
+            "inputs": inputs,
+            "upstream": upstream,
+            "outputs": [a for a in step.writes if ws.path(a).exists()],
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(started)),
+            "wall_s": round(time.time() - started, 3),
+            "versions": package_versions(),
+            "report": ctx.report,
+        }
+        ws.write_manifest(step.name, manifest)
+        log.info(f"{step.name}: done in {manifest['wall_s']:.1f} s")
+        return manifest
+
+
+def _jsonable(value):
+    import json
+
+    return json.loads(json.dumps(value, default=str))

@@ -1,0 +1,3 @@
+"""Pipeline steps, one module each. A step never imports another step."""
+
+ALL_STEPS: list = []

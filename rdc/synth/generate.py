@@ -1,0 +1,190 @@
+"""`rdc synth`: write an input folder as a user would bring it, plus exact truth beside it.
+
+DIR/input/{Pictures/<group>/, Videos/<stem>.mp4 + <stem>_metadata.csv, Lidar/scan.las}
+DIR/truth/<sequence>/{frames.txt, cam_from_world.txt, camera.yaml, <frame>.npy}, mesh.ply,
+          lidar_from_scene.txt, geo.yaml
+DIR/scene.yaml
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import yaml
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from rdc.geometry.camera import CameraModel
+from rdc.geometry.poses import camera_center, quaternion_wxyz, rigid_matrix
+from rdc.io.cameras import write_camera_yaml
+from rdc.io.geo import projected_to_wgs84
+from rdc.io.las import write_las
+from rdc.io.poses import write_poses_txt
+from rdc.log import console_stream
+from rdc.synth import trajectories
+from rdc.synth.lidar_scan import scan
+from rdc.synth.render import Renderer
+from rdc.synth.scene import build_scene
+
+log = logging.getLogger("rdc.synth")
+
+CRS = "EPSG:2154"  # Lambert-93: the scene sits near Paris, coordinates around 6.5e5 and 6.86e6
+GEO_ORIGIN = np.array([652_340.0, 6_862_170.0, 41.0])
+TIME_ORIGIN_US = 1_765_600_000_000_000
+
+
+@dataclass(frozen=True)
+class Preset:
+    photo_grid: int
+    photo_orbit: int
+    video_frames: int
+    fps: float
+    lidar_points: int
+
+
+PRESETS = {
+    "small": Preset(photo_grid=4, photo_orbit=12, video_frames=60, fps=10.0, lidar_points=200_000),
+    "medium": Preset(photo_grid=5, photo_orbit=24, video_frames=240, fps=15.0, lidar_points=1_000_000),
+}
+
+
+@dataclass(frozen=True)
+class GpsNoise:
+    bias_m: float = 0.5  # constant per video, per axis
+    drift_m: float = 0.6  # slowly varying part
+    white_m: float = 0.3
+    vertical_factor: float = 1.5
+    attitude_deg: float = 1.5
+
+
+def sequences_for(preset: Preset) -> list[trajectories.Sequence]:
+    photo_camera = CameraModel("PINHOLE", 640, 480, (520.0, 520.0, 320.0, 240.0))
+    photos = trajectories.photo_poses(preset.photo_grid, preset.photo_orbit)
+    orbit_camera = CameraModel("SIMPLE_PINHOLE", 640, 480, (500.0, 320.0, 240.0))
+    pass_camera = CameraModel("OPENCV", 640, 480, (480.0, 482.0, 318.0, 243.0, -0.08, 0.012, 0.0006, -0.0004))
+    n = preset.video_frames
+    video_names = [f"{i:06d}" for i in range(n)]
+    return [
+        trajectories.Sequence("dslr", "photos", photo_camera,
+                              [f"IMG_{i:04d}" for i in range(len(photos))], photos),
+        trajectories.Sequence("flight_orbit", "video", orbit_camera, video_names,
+                              trajectories.orbit_video(n), preset.fps),
+        trajectories.Sequence("flight_pass", "video", pass_camera, video_names,
+                              trajectories.pass_video(n), preset.fps),
+    ]
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, sigma: float, correlation_frames: float) -> np.ndarray:
+    white = rng.normal(0, 1, (n + int(6 * correlation_frames), 3))
+    kernel = np.exp(-0.5 * (np.arange(-3 * correlation_frames, 3 * correlation_frames + 1)
+                            / correlation_frames) ** 2)
+    smooth = np.stack([np.convolve(white[:, k], kernel, mode="valid")[:n] for k in range(3)], 1)
+    smooth -= smooth.mean(axis=0)  # the constant part is the bias, drawn apart
+    return smooth / smooth.std(axis=0, keepdims=True).clip(1e-9) * sigma
+
+
+def noisy_metadata(seq: trajectories.Sequence, rng: np.random.Generator, noise: GpsNoise) -> pd.DataFrame:
+    """The per-frame CSV a consumer drone would log: time, noisy GPS and noisy attitude."""
+    n = len(seq.frame_names)
+    centers = np.array([camera_center(p) for p in seq.cam_from_world])
+    scale = np.array([1.0, 1.0, noise.vertical_factor])
+    error = (rng.normal(0, noise.bias_m, 3) + _smooth_noise(rng, n, noise.drift_m, 2 * seq.fps)
+             + rng.normal(0, noise.white_m, (n, 3))) * scale
+    geo = projected_to_wgs84(centers + error + GEO_ORIGIN, CRS)
+    quats = []
+    for pose in seq.cam_from_world:
+        axis = rng.normal(0, 1, 3)
+        angle = np.radians(rng.normal(0, noise.attitude_deg))
+        perturb = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+        quats.append(quaternion_wxyz(perturb @ pose[:3, :3].T))
+    quats = np.array(quats)
+    return pd.DataFrame({
+        "frame": np.arange(n),
+        "time_us": TIME_ORIGIN_US + np.round(np.arange(n) * 1e6 / seq.fps).astype(np.int64),
+        "latitude": geo[:, 0], "longitude": geo[:, 1], "altitude": geo[:, 2],
+        "qw": quats[:, 0], "qx": quats[:, 1], "qy": quats[:, 2], "qz": quats[:, 3],
+    })
+
+
+def _write_truth(seq: trajectories.Sequence, truth_dir: Path) -> Path:
+    seq_dir = truth_dir / seq.name
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    (seq_dir / "frames.txt").write_text("\n".join(seq.frame_names) + "\n")
+    write_poses_txt(seq_dir / "cam_from_world.txt", seq.cam_from_world)
+    write_camera_yaml(seq_dir / "camera.yaml", seq.camera)
+    return seq_dir
+
+
+def _render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: Path, truth_dir: Path):
+    seq_dir = _write_truth(seq, truth_dir)
+    writer = None
+    if seq.kind == "photos":
+        image_dir = input_dir / "Pictures" / seq.name
+        image_dir.mkdir(parents=True, exist_ok=True)
+    else:
+        video_path = input_dir / "Videos" / f"{seq.name}.mp4"
+        video_path.parent.mkdir(parents=True, exist_ok=True)
+        writer = cv2.VideoWriter(str(video_path), cv2.VideoWriter_fourcc(*"mp4v"), seq.fps,
+                                 (seq.camera.width, seq.camera.height))
+    frames = tqdm(zip(seq.frame_names, seq.cam_from_world), total=len(seq.frame_names),
+                  desc=f"synth: rendering {seq.name}", unit="frame", leave=False, file=console_stream(), disable=None)
+    for name, pose in frames:
+        image, depth_m = renderer.render(seq.camera, pose)
+        np.save(seq_dir / f"{name}.npy", depth_m)
+        bgr = np.ascontiguousarray(image[:, :, ::-1])
+        if writer is None:
+            cv2.imwrite(str(image_dir / f"{name}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        else:
+            writer.write(bgr)
+    if writer is not None:
+        writer.release()
+
+
+def _scene_yaml() -> str:
+    return ("# Generated by `rdc synth`: run `rdc run --config scene.yaml` next.\n"
+            + yaml.safe_dump({"input": "input", "workspace": "workspace", "output": "output", "crs": CRS},
+                             sort_keys=False))
+
+
+def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_noise_m: float = 0.005) -> str:
+    """Generate a synthetic scene into `out_dir`; returns a one-paragraph summary."""
+    started = time.time()
+    config = PRESETS[preset]
+    rng = np.random.default_rng(seed)
+    out_dir = Path(out_dir)
+    input_dir, truth_dir = out_dir / "input", out_dir / "truth"
+    truth_dir.mkdir(parents=True, exist_ok=True)
+
+    scene = build_scene(rng)
+    renderer = Renderer(scene)
+    import open3d as o3d
+
+    o3d.io.write_triangle_mesh(str(truth_dir / "mesh.ply"), scene.to_open3d())
+    sequences = sequences_for(config)
+    for seq in sequences:
+        _render_sequence(renderer, seq, input_dir, truth_dir)
+        if seq.kind == "video":
+            table = noisy_metadata(seq, rng, GpsNoise())
+            table.to_csv(input_dir / "Videos" / f"{seq.name}_metadata.csv", index=False)
+
+    points, colours = scan(renderer, config.lidar_points, lidar_noise_m, rng)
+    lidar_from_scene = rigid_matrix(np.eye(3), GEO_ORIGIN)
+    (input_dir / "Lidar").mkdir(parents=True, exist_ok=True)
+    write_las(input_dir / "Lidar" / "scan.las", points + GEO_ORIGIN, colours, crs_epsg=2154)
+    np.savetxt(truth_dir / "lidar_from_scene.txt", lidar_from_scene, fmt="%.9g")
+    geo = {"crs": CRS, "origin_m": GEO_ORIGIN.tolist(), "lidar_noise_m": lidar_noise_m,
+           "gps_noise": asdict(GpsNoise()), "preset": preset, "seed": seed,
+           "poles": [list(p) for p in scene.poles]}
+    (truth_dir / "geo.yaml").write_text(yaml.safe_dump(geo, sort_keys=False))
+    (out_dir / "scene.yaml").write_text(_scene_yaml())
+    frames = sum(len(s.frame_names) for s in sequences)
+    return (f"wrote {out_dir}: {frames} frames in {len(sequences)} sequences "
+            f"({', '.join(s.name for s in sequences)}), {len(points)} lidar points, "
+            f"{len(scene.triangles)} triangles, in {time.time() - started:.0f} s; "
+            f"next: rdc run --config {out_dir / 'scene.yaml'}")

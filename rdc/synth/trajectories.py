@@ -1,0 +1,62 @@
+"""Camera paths of the synthetic scenes: a photogrammetry pattern and smooth drone-like videos."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rdc.geometry.camera import CameraModel
+from rdc.geometry.poses import cam_from_world_matrix, look_at
+
+
+@dataclass
+class Sequence:
+    name: str  # the sequence name the export uses (photo group folder, or video stem)
+    kind: str  # "photos" or "video"
+    camera: CameraModel
+    frame_names: list[str]
+    cam_from_world: np.ndarray  # (N, 3, 4)
+    fps: float = 0.0
+
+
+def _pose(center, target) -> np.ndarray:
+    center = np.asarray(center, float)
+    return cam_from_world_matrix(look_at(center, np.asarray(target, float)).T, center)
+
+
+def photo_poses(grid_n: int, orbit_n: int, half_extent_m: float = 9.0) -> np.ndarray:
+    """A grid of oblique views from above plus one or two orbits of inward views."""
+    poses = []
+    for x in np.linspace(-half_extent_m, half_extent_m, grid_n):
+        for y in np.linspace(-half_extent_m, half_extent_m, grid_n):
+            poses.append(_pose((x, y, 15.0), (0.55 * x, 0.55 * y, 0.0)))
+    rings = [(15.0, 5.0, 0.0)] if orbit_n <= 16 else [(15.0, 5.0, 0.0), (11.5, 2.5, 0.5)]
+    per_ring = orbit_n // len(rings)
+    for radius, height, phase in rings:
+        for angle in np.linspace(0, 2 * np.pi, per_ring, endpoint=False) + phase:
+            poses.append(_pose((radius * np.cos(angle), radius * np.sin(angle), height), (0, 0, 1.5)))
+    return np.array(poses)
+
+
+def orbit_video(n_frames: int, sweep_rad: float = 2.2) -> np.ndarray:
+    """A drone circling the scene, looking at its middle, with a gentle bob and sway."""
+    t = np.linspace(0, 1, n_frames)
+    angle = -2.4 + sweep_rad * t
+    radius = 11.0 + 0.8 * np.sin(2 * np.pi * t)
+    centers = np.stack([radius * np.cos(angle), radius * np.sin(angle), 6.0 + 0.6 * np.sin(3 * np.pi * t)], 1)
+    targets = np.stack([1.0 * np.sin(2 * np.pi * t), 0.8 * np.cos(2 * np.pi * t), 0.5 + 0 * t], 1)
+    return np.array([_pose(c, g) for c, g in zip(centers, targets)])
+
+
+def pass_video(n_frames: int) -> np.ndarray:
+    """A low pass across the scene, looking ahead and down, along a smooth S curve."""
+    t = np.linspace(0, 1, n_frames)
+    x = -10.0 + 19.0 * t
+    y = -6.0 + 12.0 * t + 2.0 * np.sin(2 * np.pi * t)
+    z = 4.0 + 0.5 * np.sin(np.pi * t)
+    centers = np.stack([x, y, z], 1)
+    ahead = np.gradient(centers, axis=0)
+    ahead /= np.linalg.norm(ahead, axis=1, keepdims=True)
+    targets = centers + 7.0 * ahead + np.array([0.0, 0.0, -4.0])
+    return np.array([_pose(c, g) for c, g in zip(centers, targets)])

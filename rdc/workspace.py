@@ -1,0 +1,111 @@
+"""The workspace folder: artifacts by relative path, atomic writes and per-step manifests.
+
+A step's outputs are written under temporary names (`ctx.output(...)`) and renamed into place only
+after the step returned; the manifest `.rdc/<step>.json` is written last, atomically. So a crash or a
+kill -9 at any moment leaves either the old complete state or a step without manifest (pending).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+MANIFEST_DIR = ".rdc"
+TMP_PREFIX = ".tmp-"
+# Files above this size, and folders, are fingerprinted by name, size and mtime instead of content.
+CONTENT_HASH_MAX_BYTES = 512 * 1024 * 1024
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{os.getpid()}")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _file_digest(path: Path, hasher) -> None:
+    stat = path.stat()
+    if stat.st_size > CONTENT_HASH_MAX_BYTES:
+        hasher.update(f"{stat.st_size}:{stat.st_mtime_ns}".encode())
+        return
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            hasher.update(block)
+
+
+def digest(path: Path) -> str:
+    """Content digest of a file; for a folder, a digest of every file's relative name, size, mtime."""
+    path = Path(path)
+    if not path.exists():
+        return "missing"
+    hasher = hashlib.blake2b(digest_size=16)
+    if path.is_file():
+        _file_digest(path, hasher)
+        return hasher.hexdigest()
+    for root, dirs, files in os.walk(path):
+        dirs.sort()
+        for name in sorted(files):
+            file_path = Path(root) / name
+            stat = file_path.stat()
+            rel = file_path.relative_to(path).as_posix()
+            hasher.update(f"{rel}:{stat.st_size}:{stat.st_mtime_ns}\n".encode())
+    return hasher.hexdigest()
+
+
+def remove_path(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+class Workspace:
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def path(self, artifact: str) -> Path:
+        return self.root / artifact
+
+    def tmp_path(self, artifact: str) -> Path:
+        final = self.path(artifact)
+        return final.with_name(TMP_PREFIX + final.name)
+
+    def manifest_path(self, step_name: str) -> Path:
+        return self.root / MANIFEST_DIR / f"{step_name}.json"
+
+    def read_manifest(self, step_name: str) -> dict | None:
+        path = self.manifest_path(step_name)
+        if not path.is_file():
+            return None
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError:
+            return None  # a torn manifest cannot happen with atomic writes, but never trust it
+
+    def write_manifest(self, step_name: str, manifest: dict) -> None:
+        write_text_atomic(self.manifest_path(step_name), json.dumps(manifest, indent=2, default=str))
+
+    def forget(self, step_name: str) -> None:
+        """Remove a step's manifest so that it no longer looks done (before it reruns)."""
+        path = self.manifest_path(step_name)
+        if path.exists():
+            path.unlink()
+
+    def clear_tmp(self, artifacts: list[str]) -> None:
+        for artifact in artifacts:
+            remove_path(self.tmp_path(artifact))
+
+    def commit(self, artifacts: list[str]) -> None:
+        """Move each artifact written under its temporary name into place."""
+        for artifact in artifacts:
+            tmp, final = self.tmp_path(artifact), self.path(artifact)
+            if not tmp.exists():
+                continue
+            remove_path(final)
+            os.replace(tmp, final)

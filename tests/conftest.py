@@ -1,0 +1,23 @@
+import os
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def synth_small(tmp_path_factory):
+    """One `small` synthetic scene for the whole session (about 35 s on 2 cores)."""
+    from rdc.synth.generate import generate
+
+    out = tmp_path_factory.mktemp("synth_small")
+    generate(out, preset="small", seed=3)
+    return out
+
+
+@pytest.fixture
+def shared_data():
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared real data not found at {SHARED_DATA}")
+    return SHARED_DATA

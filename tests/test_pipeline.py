@@ -1,0 +1,136 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rdc.errors import UserError
+from rdc.pipeline import Pipeline
+from toy_steps import TOY_STEPS, toy_config
+
+
+@pytest.fixture
+def root(tmp_path):
+    (tmp_path / "input").mkdir()
+    (tmp_path / "input" / "numbers.txt").write_text("1 2 3\n")
+    return tmp_path
+
+
+def _states(pipeline):
+    return {s.step.name: (s.state, s.reason) for s in pipeline.states()}
+
+
+def test_fresh_run_then_everything_done(root):
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    assert {s for s, _ in _states(pipeline).values()} == {"pending"}
+    assert pipeline.run() == ["count", "double", "report"]
+    assert (root / "ws" / "report.txt").read_text() == "value=6\n"
+    assert {s for s, _ in _states(pipeline).values()} == {"done"}
+    assert pipeline.run() == []
+
+
+def test_manifest_records_config_inputs_outputs_and_versions(root):
+    Pipeline(toy_config(root), TOY_STEPS).run()
+    manifest = json.loads((root / "ws" / ".rdc" / "count.json").read_text())
+    assert manifest["config"] == {"toy": {"factor": 1}}
+    assert set(manifest["inputs"]) == {"input:numbers.txt"}
+    assert manifest["outputs"] == ["count.txt"]
+    assert manifest["report"] == {"numbers": 3}
+    assert "numpy" in manifest["versions"] and manifest["wall_s"] >= 0
+    double = json.loads((root / "ws" / ".rdc" / "double.json").read_text())
+    assert double["upstream"] == {"count": manifest["run_id"]}
+
+
+def test_config_change_makes_the_step_and_downstream_stale(root):
+    Pipeline(toy_config(root), TOY_STEPS).run()
+    config = toy_config(root)
+    config["toy"]["factor"] = 10
+    pipeline = Pipeline(config, TOY_STEPS)
+    states = _states(pipeline)
+    assert states["count"] == ("stale", "config changed: toy")
+    assert states["double"] == ("stale", "upstream count is stale")
+    assert pipeline.run() == ["count", "double", "report"]
+    assert (root / "ws" / "report.txt").read_text() == "value=60\n"
+
+
+def test_replaced_input_artifact_makes_downstream_stale(root):
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    pipeline.run()
+    (root / "ws" / "count.txt").write_text("100")  # a manual fix of an intermediate result
+    states = _states(pipeline)
+    assert states["count"][0] == "done"
+    assert states["double"] == ("stale", "input count.txt changed")
+    assert states["report"] == ("stale", "upstream double is stale")
+    assert pipeline.run() == ["double", "report"]
+    assert (root / "ws" / "report.txt").read_text() == "value=200\n"
+
+
+def test_changed_user_input_makes_the_first_step_stale(root):
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    pipeline.run()
+    (root / "input" / "numbers.txt").write_text("1 2 3 4\n")
+    assert _states(pipeline)["count"] == ("stale", "input input:numbers.txt changed")
+
+
+def test_only_reruns_one_step_and_downstream_becomes_stale(root):
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    pipeline.run()
+    assert pipeline.run(only="double") == ["double"]
+    states = _states(pipeline)
+    assert states["count"][0] == "done" and states["double"][0] == "done"
+    assert states["report"] == ("stale", "upstream double reran")
+
+
+def test_from_until_force_and_unknown_step(root):
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    assert pipeline.run(until="count") == ["count"]
+    assert pipeline.run(start="double", until="double") == ["double"]
+    assert pipeline.run(force=True, start="count") == ["count", "double", "report"]
+    with pytest.raises(UserError, match="unknown step 'nope'"):
+        pipeline.run(only="nope")
+
+
+def test_only_with_pending_upstream_is_a_clear_error(root):
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    with pytest.raises(UserError, match="double needs count, which has not run"):
+        pipeline.run(only="double")
+
+
+def test_deleted_output_makes_the_step_stale(root):
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    pipeline.run()
+    (root / "ws" / "report.txt").unlink()
+    assert _states(pipeline)["report"] == ("stale", "output report.txt missing")
+
+
+def test_resume_after_a_step_killed_midway(root):
+    """kill -9 inside `double`: no manifest and no output for it; the next run resumes there."""
+    env = dict(os.environ, RDC_TOY_KILL="1",
+               PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
+    result = subprocess.run([sys.executable, str(Path(__file__).parent / "toy_steps.py"), str(root)], env=env)
+    assert result.returncode == -9
+    ws = root / "ws"
+    assert (ws / ".rdc" / "count.json").is_file()
+    assert not (ws / ".rdc" / "double.json").exists()
+    assert not (ws / "double").exists()  # the half-written folder never took the final name
+    assert (ws / ".tmp-double" / "partial.txt").exists()
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    states = _states(pipeline)
+    assert states["count"][0] == "done" and states["double"][0] == "pending"
+    assert pipeline.run() == ["double", "report"]
+    assert not (ws / ".tmp-double").exists()
+    assert sorted(p.name for p in (ws / "double").iterdir()) == ["value.txt"]
+    assert (ws / "report.txt").read_text() == "value=6\n"
+
+
+def test_failing_step_leaves_no_manifest_and_no_temporary_output(root):
+    pipeline = Pipeline(toy_config(root), TOY_STEPS)
+    pipeline.run()
+    (root / "ws" / "count.txt").write_text("not a number")
+    with pytest.raises(ValueError):
+        pipeline.run()
+    assert not (root / "ws" / ".rdc" / "double.json").exists()
+    assert not (root / "ws" / ".tmp-double").exists()
+    assert _states(pipeline)["double"][0] == "pending"
