@@ -30,6 +30,9 @@ class Option:
     is_path: bool = False
 
 
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV",
+                 "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "OPENCV_FISHEYE", "FOV", "THIN_PRISM_FISHEYE")
+
 def _opt(default, type_, doc, **kw) -> Option:
     return Option(default, type_, doc, **kw)
 
@@ -41,6 +44,35 @@ SCHEMA: dict[str, Any] = {
                       is_path=True),
     "output": _opt("output", str, "folder for the exported dataset", is_path=True),
     "crs": _opt("EPSG:2154", str, "projected CRS of the point cloud and of GPS once converted"),
+    "prepare_lidar": {
+        "outlier_removal": _opt("statistical", str, "outlier filter: global statistics, ETH3D-like local "
+                                "statistics, or none", choices=("statistical", "local", "none")),
+        "outlier_neighbors": _opt(16, int, "neighbours per point for the outlier statistics", min=2, max=256),
+        "outlier_std_ratio": _opt(2.5, float, "a point is an outlier beyond mean + ratio * std of the "
+                                  "neighbour distances", min=0.1),
+        "voxel_size_m": _opt(0.0, float, "voxel subsampling size in metres (0: keep every point)", min=0.0),
+        "align_scans": _opt(False, bool, "align every scan to the first by multi-scale ICP before merging"),
+        "align_max_distance_m": _opt(0.5, float, "coarsest ICP correspondence distance of scan alignment",
+                                     min=1e-4),
+    },
+    "prepare_pictures": {
+        "camera_model": _opt("SIMPLE_RADIAL", str, "COLMAP camera model of each photo group",
+                             choices=CAMERA_MODELS),
+    },
+    "prepare_videos": {
+        "lowfps": _opt(1.0, float, "frames per second of the low-fps frame list used for mapping",
+                       min=0.01),
+        "max_sequence_length": _opt(1000, int, "frames per localization chunk (bounds memory)", min=10),
+        "save_space": _opt(False, bool, "extract only the low-fps frames now, the rest when needed"),
+        "jpeg_quality": _opt(95, int, "JPEG quality of extracted frames", min=50, max=100),
+    },
+    "sample_frames": {
+        "total_frames": _opt(200, int, "frames (photos included) for the thorough reconstruction", min=2),
+        "orientation_weight": _opt(4.0, float, "metres that a unit change of viewing direction is worth "
+                                   "in the 6-D K-means", min=0.0),
+        "resolution_weight": _opt(1.0, float, "exponent of the sample weight width*height/fps", min=0.0),
+        "seed": _opt(0, int, "random seed of the K-means"),
+    },
 }
 
 _TYPE_NAMES = {int: "int", float: "float", str: "str", bool: "bool", list: "list", dict: "mapping"}

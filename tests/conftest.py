@@ -21,3 +21,14 @@ def shared_data():
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared real data not found at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def synth_small_ingested(synth_small):
+    """The small scene after the ingest steps (workspace inside the scene folder); read it only."""
+    from rdc.config import load_config
+    from rdc.pipeline import Pipeline
+
+    config = load_config(synth_small / "scene.yaml")
+    Pipeline(config).run(until="prepare_videos")
+    return config

@@ -17,12 +17,14 @@ import cv2
 import numpy as np
 import pandas as pd
 import yaml
+from PIL import Image
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.poses import camera_center, quaternion_wxyz, rigid_matrix
 from rdc.io.cameras import write_camera_yaml
+from rdc.io.exif import gps_exif
 from rdc.io.geo import projected_to_wgs84
 from rdc.io.las import write_las
 from rdc.io.poses import write_poses_txt
@@ -121,12 +123,22 @@ def _write_truth(seq: trajectories.Sequence, truth_dir: Path) -> Path:
     return seq_dir
 
 
-def _render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: Path, truth_dir: Path):
+def _photo_gps(seq: trajectories.Sequence, rng: np.random.Generator, noise: GpsNoise) -> np.ndarray:
+    """(N, 3) noisy WGS84 positions of the photos, as a camera's GPS would tag them."""
+    centers = np.array([camera_center(p) for p in seq.cam_from_world])
+    error = (rng.normal(0, noise.bias_m, 3) + rng.normal(0, noise.drift_m, centers.shape)) \
+        * np.array([1.0, 1.0, noise.vertical_factor])
+    return projected_to_wgs84(centers + error + GEO_ORIGIN, CRS)
+
+
+def _render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: Path, truth_dir: Path,
+                     rng: np.random.Generator):
     seq_dir = _write_truth(seq, truth_dir)
     writer = None
     if seq.kind == "photos":
         image_dir = input_dir / "Pictures" / seq.name
         image_dir.mkdir(parents=True, exist_ok=True)
+        gps = _photo_gps(seq, rng, GpsNoise())
     else:
         video_path = input_dir / "Videos" / f"{seq.name}.mp4"
         video_path.parent.mkdir(parents=True, exist_ok=True)
@@ -134,14 +146,13 @@ def _render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: 
                                  (seq.camera.width, seq.camera.height))
     frames = tqdm(zip(seq.frame_names, seq.cam_from_world), total=len(seq.frame_names),
                   desc=f"synth: rendering {seq.name}", unit="frame", leave=False, file=console_stream(), disable=None)
-    for name, pose in frames:
+    for index, (name, pose) in enumerate(frames):
         image, depth_m = renderer.render(seq.camera, pose)
         np.save(seq_dir / f"{name}.npy", depth_m)
-        bgr = np.ascontiguousarray(image[:, :, ::-1])
         if writer is None:
-            cv2.imwrite(str(image_dir / f"{name}.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+            Image.fromarray(image).save(image_dir / f"{name}.jpg", quality=95, exif=gps_exif(*gps[index]))
         else:
-            writer.write(bgr)
+            writer.write(np.ascontiguousarray(image[:, :, ::-1]))
     if writer is not None:
         writer.release()
 
@@ -168,7 +179,7 @@ def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_no
     o3d.io.write_triangle_mesh(str(truth_dir / "mesh.ply"), scene.to_open3d())
     sequences = sequences_for(config)
     for seq in sequences:
-        _render_sequence(renderer, seq, input_dir, truth_dir)
+        _render_sequence(renderer, seq, input_dir, truth_dir, rng)
         if seq.kind == "video":
             table = noisy_metadata(seq, rng, GpsNoise())
             table.to_csv(input_dir / "Videos" / f"{seq.name}_metadata.csv", index=False)

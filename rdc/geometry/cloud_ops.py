@@ -1,0 +1,71 @@
+"""Point cloud operations shared by steps: outlier removal, subsampling, spacing, ICP."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+
+def to_open3d(xyz: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, np.float64)))
+
+
+def neighbour_distances(xyz: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (N, k) to and indices (N, k) of each point's k nearest other points."""
+    tree = cKDTree(xyz)
+    distances, indices = tree.query(xyz, k=k + 1, workers=-1)
+    return distances[:, 1:], indices[:, 1:]
+
+
+def outlier_mask(xyz: np.ndarray, method: str, k: int, std_ratio: float) -> np.ndarray:
+    """True for the points to keep.
+
+    statistical: mean neighbour distance within global mean + std_ratio * std (PCL's filter).
+    local: the same test against the statistics of the point's own neighbours, which keeps sparse
+    but regular far-range scan areas that a global threshold would strip (ETH3D's variant)."""
+    if method == "none" or len(xyz) <= k + 1:
+        return np.ones(len(xyz), bool)
+    distances, indices = neighbour_distances(xyz, k)
+    mean_distance = distances.mean(axis=1)
+    if method == "statistical":
+        return mean_distance <= mean_distance.mean() + std_ratio * mean_distance.std()
+    if method == "local":
+        around = mean_distance[indices]
+        return mean_distance <= around.mean(axis=1) + std_ratio * around.std(axis=1)
+    raise ValueError(f"unknown outlier method {method!r}")
+
+
+def voxel_subsample_index(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Index of one point per occupied voxel (the first one met), in input order."""
+    keys = np.floor((xyz - xyz.min(axis=0)) / voxel_m).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def median_spacing(xyz: np.ndarray, sample: int = 100_000, seed: int = 0) -> float:
+    """Median distance from a point to its nearest neighbour (on a random sample of points)."""
+    if len(xyz) < 2:
+        return 0.0
+    pick = np.random.default_rng(seed).choice(len(xyz), min(sample, len(xyz)), replace=False)
+    distances, _ = cKDTree(xyz).query(xyz[pick], k=2, workers=-1)
+    return float(np.median(distances[:, 1]))
+
+
+def multiscale_icp(source: np.ndarray, target: np.ndarray, max_distance_m: float, scales: int = 3,
+                   init: np.ndarray | None = None, iterations: int = 30) -> tuple[np.ndarray, float, float]:
+    """Rigid point-to-plane ICP, coarse to fine: (target_from_source 4x4, fitness, inlier rmse)."""
+    transform = np.eye(4) if init is None else np.asarray(init, float)
+    result = None
+    for level in range(scales):
+        distance = max_distance_m / 2 ** level
+        voxel = distance / 4
+        src = to_open3d(source).voxel_down_sample(voxel)
+        tgt = to_open3d(target).voxel_down_sample(voxel)
+        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel * 2, max_nn=30))
+        result = o3d.pipelines.registration.registration_icp(
+            src, tgt, distance, transform,
+            o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations))
+        transform = np.asarray(result.transformation)
+    return transform, float(result.fitness), float(result.inlier_rmse)

@@ -1,0 +1,127 @@
+"""prepare_lidar: read every cloud in Lidar/, shift by one float64 centroid, clean, align, merge.
+
+Writes `centroid.txt` (x y z of the shift, metres, in the input's CRS) and `lidar/`:
+cloud.ply (merged, float32, local frame), scans/<name>.ply, scan_transforms/<name>.txt (4x4,
+local frame, merged_from_scan), scans.mlp (MeshLab project of the scans), summary.json.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+
+from rdc.errors import UserError
+from rdc.geometry.cloud_ops import median_spacing, multiscale_icp, outlier_mask, voxel_subsample_index
+from rdc.io.meshlab import write_mlp
+from rdc.io.pointcloud import CLOUD_SUFFIXES, PointCloud, find_clouds, read_point_cloud, write_cloud_ply
+from rdc.step import Context, Step
+
+log = logging.getLogger("rdc.prepare_lidar")
+
+
+def compute_centroid(clouds: list[PointCloud]) -> np.ndarray:
+    total = sum(len(c) for c in clouds)
+    return sum(c.xyz.sum(axis=0) for c in clouds) / total  # float64 sums: exact to well below 1 mm
+
+
+def clean(cloud: PointCloud, section: dict) -> PointCloud:
+    if section["voxel_size_m"] > 0:
+        cloud = cloud.subset(voxel_subsample_index(cloud.xyz, section["voxel_size_m"]))
+    keep = outlier_mask(cloud.xyz, section["outlier_removal"], section["outlier_neighbors"],
+                        section["outlier_std_ratio"])
+    return cloud.subset(keep)
+
+
+def _warn_on_units(name: str, cloud: PointCloud) -> None:
+    unit = (cloud.linear_unit or "").lower()
+    if unit and unit not in ("metre", "meter", "m"):
+        log.warning(f"{name}: its CRS unit is '{cloud.linear_unit}', rdc works in metres: reproject the "
+                    "cloud to a metric CRS first (e.g. with PDAL or CloudCompare)")
+
+
+def run(ctx: Context) -> None:
+    section = ctx.section
+    paths = find_clouds(ctx.input("Lidar"))
+    if not paths:
+        raise UserError(f"{ctx.input('Lidar')}: no point cloud found (supported: {', '.join(CLOUD_SUFFIXES)})")
+    clouds = []
+    for path in ctx.progress(paths, "reading", unit="file"):
+        cloud = read_point_cloud(path)
+        _warn_on_units(path.name, cloud)
+        clouds.append(cloud)
+    centroid = compute_centroid(clouds)
+    np.savetxt(ctx.output("centroid.txt"), centroid[None], fmt="%.6f",
+               header="centroid of the input clouds (x y z, CRS units); local = original - centroid")
+
+    out = ctx.output("lidar", directory=True)
+    (out / "scans").mkdir()
+    (out / "scan_transforms").mkdir()
+    names = _unique_names(paths)
+    cleaned, files = [], []
+    for name, path, cloud in ctx.progress(list(zip(names, paths, clouds)), "cleaning", unit="scan"):
+        local = PointCloud(cloud.xyz - centroid, cloud.rgb, cloud.intensity)
+        kept = clean(local, section)
+        files.append({"file": path.name, "points_read": len(cloud), "points_kept": len(kept)})
+        log.info(f"{path.name}: {len(cloud)} points, {len(kept)} after cleaning")
+        cleaned.append(kept)
+
+    transforms = [np.eye(4) for _ in cleaned]
+    if section["align_scans"] and len(cleaned) > 1:
+        for i in ctx.progress(range(1, len(cleaned)), "aligning scans", unit="scan"):
+            transforms[i], fitness, rmse = multiscale_icp(cleaned[i].xyz, cleaned[0].xyz,
+                                                          section["align_max_distance_m"])
+            files[i].update(icp_fitness=fitness, icp_rmse_m=rmse)
+            if fitness < 0.3:
+                log.warning(f"{names[i]}: scan alignment fitness {fitness:.2f} is low; check the scan overlap")
+            xyz = cleaned[i].xyz @ transforms[i][:3, :3].T + transforms[i][:3, 3]
+            cleaned[i] = PointCloud(xyz, cleaned[i].rgb, cleaned[i].intensity)
+
+    layers = []
+    for name, cloud, transform in zip(names, cleaned, transforms):
+        write_cloud_ply(out / "scans" / f"{name}.ply", cloud)
+        np.savetxt(out / "scan_transforms" / f"{name}.txt", transform, fmt="%.12g")
+        layers.append((name, f"scans/{name}.ply", np.eye(4)))  # the scans are saved already aligned
+    write_mlp(out / "scans.mlp", layers)
+
+    merged = PointCloud.concatenate(cleaned)
+    if len(merged) == 0:
+        raise UserError("every point was removed by the cleaning: lower outlier_std_ratio's strictness")
+    write_cloud_ply(out / "cloud.ply", merged)
+    summary = summarize(merged, centroid)
+    summary["files"] = files
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    ctx.report.update({k: summary[k] for k in ("points", "median_spacing_m", "bbox_min", "bbox_max")})
+    ctx.report["points_read"] = sum(f["points_read"] for f in files)
+
+
+def summarize(cloud: PointCloud, centroid: np.ndarray) -> dict:
+    return {
+        "points": len(cloud),
+        "centroid": centroid.tolist(),
+        "bbox_min": cloud.xyz.min(axis=0).round(4).tolist(),
+        "bbox_max": cloud.xyz.max(axis=0).round(4).tolist(),
+        "median_spacing_m": round(median_spacing(cloud.xyz), 6),
+        "has_rgb": cloud.rgb is not None,
+        "has_intensity": cloud.intensity is not None,
+    }
+
+
+def _unique_names(paths) -> list[str]:
+    names, seen = [], {}
+    for path in paths:
+        stem = path.stem
+        seen[stem] = seen.get(stem, 0) + 1
+        names.append(stem if seen[stem] == 1 else f"{stem}_{seen[stem]}")
+    return names
+
+
+STEP = Step(
+    name="prepare_lidar",
+    doc="read, shift by a float64 centroid, clean, align and merge the point clouds of Lidar/",
+    run=run,
+    config_keys=("prepare_lidar",),
+    inputs=("Lidar",),
+    writes=("centroid.txt", "lidar"),
+)

@@ -1,0 +1,106 @@
+"""prepare_videos: frames and a per-frame metadata table for every video in Videos/.
+
+Writes `videos/<stem>/`: frames/<000123>.jpg (all frames, or the low-fps ones with save_space),
+metadata.csv (rdc.io.metadata.COLUMNS), lowfps.txt and chunks/chunk_NNN.txt (frame names).
+Videos in Videos/no_groundtruth/ help the mapping but get no ground truth.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from rdc.errors import UserError
+from rdc.io.metadata import read_user_metadata, write_table
+from rdc.io.video import VIDEO_SUFFIXES, extract_frames, frame_name, probe
+from rdc.step import Context, Step
+
+log = logging.getLogger("rdc.prepare_videos")
+
+
+def find_videos(folder: Path) -> list[tuple[Path, bool]]:
+    """(video, no_groundtruth) for Videos/*.mp4... and Videos/no_groundtruth/*."""
+    found = []
+    for sub, no_gt in ((folder, False), (folder / "no_groundtruth", True)):
+        if sub.is_dir():
+            found += [(p, no_gt) for p in sorted(sub.iterdir())
+                      if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES]
+    stems = [p.stem for p, _ in found]
+    duplicates = sorted({s for s in stems if stems.count(s) > 1})
+    if duplicates:
+        raise UserError(f"{folder}: several videos named {duplicates[0]!r}; video names must be unique")
+    return found
+
+
+def lowfps_indices(n_frames: int, fps: float, lowfps: float) -> np.ndarray:
+    return np.arange(0, n_frames, max(1, int(round(fps / lowfps))))
+
+
+def metadata_table(video: Path, info: dict, no_gt: bool, section: dict, crs: str,
+                   centroid: np.ndarray) -> pd.DataFrame:
+    n, fps = info["frames"], info["fps"]
+    csv = video.with_name(f"{video.stem}_metadata.csv")
+    if csv.is_file():
+        table = read_user_metadata(csv, n, fps, crs, centroid)
+    else:
+        log.info(f"{video.name}: no {csv.name}, a generic video (time from fps, position unknown)")
+        table = pd.DataFrame({"time_us": np.round(np.arange(n) * 1e6 / fps).astype(np.int64)})
+        for column in ("x", "y", "z", "qw", "qx", "qy", "qz"):
+            table[column] = np.nan
+        table["location_valid"], table["indoor"] = False, False
+        table["camera_model"], table["camera_params"] = "", ""
+    names = [frame_name(i) for i in range(n)]
+    table.insert(0, "sequence", video.stem)
+    table.insert(1, "frame", np.arange(n))
+    table.insert(2, "name", names)
+    table.insert(3, "image", [f"videos/{video.stem}/frames/{name}.jpg" for name in names])
+    table["width"], table["height"], table["fps"] = info["width"], info["height"], fps
+    table["no_groundtruth"] = no_gt
+    table["lowfps"] = False
+    table.loc[lowfps_indices(n, fps, section["lowfps"]), "lowfps"] = True
+    table["chunk"] = np.arange(n) // section["max_sequence_length"]
+    return table
+
+
+def run(ctx: Context) -> None:
+    section = ctx.section
+    videos = find_videos(ctx.input("Videos"))
+    if not videos:
+        log.warning(f"{ctx.input('Videos')}: no video found ({', '.join(VIDEO_SUFFIXES)})")
+    centroid = np.loadtxt(ctx.read("centroid.txt"), ndmin=1)
+    out = ctx.output("videos", directory=True)
+    summary = {}
+    for video, no_gt in videos:
+        info = probe(video)
+        table = metadata_table(video, info, no_gt, section, ctx.config["crs"], centroid)
+        video_dir = out / video.stem
+        wanted = np.flatnonzero(table["lowfps"]) if section["save_space"] else None
+        bar = ctx.progress(None, f"extracting {video.name}", total=info["frames"] if wanted is None
+                           else len(wanted), unit="frame")
+        extract_frames(video, video_dir / "frames", wanted, section["jpeg_quality"], lambda _: bar.update())
+        bar.close()
+        write_table(video_dir / "metadata.csv", table)
+        (video_dir / "lowfps.txt").write_text("\n".join(table.loc[table.lowfps, "name"]) + "\n")
+        (video_dir / "chunks").mkdir()
+        for chunk, rows in table.groupby("chunk"):
+            (video_dir / "chunks" / f"chunk_{chunk:03d}.txt").write_text("\n".join(rows["name"]) + "\n")
+        summary[video.stem] = {"frames": info["frames"], "fps": info["fps"],
+                               "located": int(table.location_valid.sum()), "lowfps": int(table.lowfps.sum()),
+                               "no_groundtruth": no_gt}
+        log.info(f"{video.name}: {info['frames']} frames at {info['fps']:.2f} fps, "
+                 f"{int(table.location_valid.sum())} with a position")
+    ctx.report["videos"] = summary
+
+
+STEP = Step(
+    name="prepare_videos",
+    doc="extract video frames and build per-frame metadata (time, GPS to local, attitude)",
+    run=run,
+    config_keys=("prepare_videos", "crs"),
+    inputs=("Videos",),
+    reads=("centroid.txt",),
+    writes=("videos",),
+)
