@@ -55,10 +55,6 @@ SCHEMA: dict[str, Any] = {
         "align_max_distance_m": _opt(0.5, float, "coarsest ICP correspondence distance of scan alignment",
                                      min=1e-4),
     },
-    "prepare_pictures": {
-        "camera_model": _opt("SIMPLE_RADIAL", str, "COLMAP camera model of each photo group",
-                             choices=CAMERA_MODELS),
-    },
     "prepare_videos": {
         "lowfps": _opt(1.0, float, "frames per second of the low-fps frame list used for mapping",
                        min=0.01),
@@ -72,6 +68,47 @@ SCHEMA: dict[str, Any] = {
                                    "in the 6-D K-means", min=0.0),
         "resolution_weight": _opt(1.0, float, "exponent of the sample weight width*height/fps", min=0.0),
         "seed": _opt(0, int, "random seed of the K-means"),
+    },
+    "sfm": {
+        "camera_model": _opt("OPENCV", str, "COLMAP model of cameras whose intrinsics are unknown",
+                             choices=CAMERA_MODELS),
+        "known_intrinsics": _opt("prior", str, "intrinsics from the metadata: refined, or held fixed",
+                                 choices=("prior", "fixed")),
+        "matcher": _opt("auto", str, "pair selection; auto: exhaustive up to exhaustive_max_images, then "
+                        "spatial with GPS, else sequential",
+                        choices=("auto", "exhaustive", "sequential", "spatial", "vocab_tree")),
+        "exhaustive_max_images": _opt(150, int, "largest image count matched exhaustively by auto", min=2),
+        "sequential_overlap": _opt(10, int, "neighbours matched in sequential and spatial matching", min=1),
+        "spatial_neighbors": _opt(20, int, "nearest images by GPS matched in spatial matching", min=1),
+        "vocab_tree_path": _opt("", str, "vocabulary tree file for matcher vocab_tree"),
+        "mapper": _opt("incremental", str, "COLMAP mapper", choices=("incremental", "global")),
+        "max_image_size": _opt(1600, int, "images are downscaled to this size for SIFT", min=100),
+        "max_num_features": _opt(8192, int, "SIFT features per image", min=100),
+        "min_model_size": _opt(10, int, "models with fewer images are reported as failed", min=3),
+        "final_bundle_adjustment": _opt(True, bool, "a global bundle adjustment of the largest model"),
+        "refine_principal_point": _opt(True, bool, "let the final bundle adjustment refine principal "
+                                       "points (many images constrain them; a fixed centre biases poses)"),
+        "seed": _opt(0, int, "random seed of the mapper"),
+    },
+    "georegister": {
+        "max_error_m": _opt(3.0, float, "RANSAC inlier distance between a camera centre and its GPS", min=0.01),
+        "min_common_images": _opt(3, int, "registered frames with GPS needed to georegister", min=3),
+        "min_inlier_ratio": _opt(0.5, float, "below this share of inliers the GPS is deemed too noisy",
+                                 min=0.0, max=1.0),
+    },
+    "localize_videos": {
+        "reference_frames": _opt(3, int, "registered neighbour frames each frame is matched with", min=1),
+        "model_neighbors": _opt(6, int, "model images each low-fps frame is matched with (nearest in time "
+                                "and in space)", min=1),
+        "min_inliers": _opt(30, int, "PnP inliers needed to accept a frame's pose", min=6),
+        "pnp_max_error_px": _opt(4.0, float, "RANSAC reprojection threshold of the pose estimation", min=0.5),
+        "ratio_test": _opt(0.8, float, "SIFT ratio test of the frame-to-frame matching", min=0.1, max=1.0),
+        "refine_intrinsics": _opt(True, bool, "refine each video's intrinsics on its localized frames (the "
+                                  "model's points fixed), then every pose with them"),
+        "intrinsics_frames": _opt(150, int, "frames, evenly spread, used to refine a video's intrinsics",
+                                  min=5),
+        "refine_principal_point": _opt(True, bool, "include the principal point in that refinement"),
+        "keep_database": _opt(False, bool, "keep the localization database (large) for inspection"),
     },
 }
 

@@ -61,3 +61,48 @@ def extract_frames(path: Path, out_dir: Path, indices: Iterable[int] | None = No
         index += 1
     capture.release()
     return written
+
+
+class VideoWriter:
+    """H.264 mp4 through imageio-ffmpeg's bundled ffmpeg (OpenCV's own writer has no H.264)."""
+
+    def __init__(self, path: Path, fps: float, width: int, height: int, crf: int = 16):
+        import imageio_ffmpeg
+
+        self._writer = imageio_ffmpeg.write_frames(
+            str(path), (width, height), fps=fps, codec="libx264", quality=None, macro_block_size=1,
+            output_params=["-crf", str(crf), "-preset", "medium"], pix_fmt_out="yuv420p",
+            ffmpeg_log_level="error")
+        self._writer.send(None)
+
+    def write_rgb(self, image) -> None:
+        import numpy as np
+
+        self._writer.send(np.ascontiguousarray(image))
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class SequentialFrameReader:
+    """Frames of a video by index, for indices that never go backwards (one decode pass)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._capture = _open(path)
+        self._next = 0
+
+    def read(self, index: int):
+        if index < self._next:
+            self._capture.release()
+            self._capture, self._next = _open(self.path), 0
+        while self._next < index:
+            if not self._capture.grab():
+                return None
+            self._next += 1
+        ok, frame = self._capture.read()
+        self._next += 1
+        return frame if ok else None
+
+    def close(self) -> None:
+        self._capture.release()

@@ -1,10 +1,14 @@
 """Pipeline steps, one module each, in pipeline order. A step never imports another step."""
 
-from rdc.steps import prepare_lidar, prepare_pictures, prepare_videos, sample_frames
+from rdc.steps import (georegister, localize_videos, prepare_lidar, prepare_pictures, prepare_videos,
+                       sample_frames, sfm)
 
 ALL_STEPS = [
     prepare_lidar.STEP,
     prepare_pictures.STEP,
     prepare_videos.STEP,
     sample_frames.STEP,
+    sfm.STEP,
+    georegister.STEP,
+    localize_videos.STEP,
 ]

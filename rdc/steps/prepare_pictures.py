@@ -58,7 +58,7 @@ def _develop_raw(source: Path, target: Path) -> None:
     cv2.imwrite(str(target), rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
 
 
-def group_table(group: str, images: list[Path], out_dir: Path, section: dict, crs: str,
+def group_table(group: str, images: list[Path], out_dir: Path, crs: str,
                 centroid: np.ndarray) -> pd.DataFrame:
     rows = []
     for index, source in enumerate(images):
@@ -89,7 +89,7 @@ def group_table(group: str, images: list[Path], out_dir: Path, section: dict, cr
     for column in ("qw", "qx", "qy", "qz"):
         table[column] = np.nan
     table["fps"] = 0.0
-    table["camera_model"], table["camera_params"] = section["camera_model"], ""
+    table["camera_model"], table["camera_params"] = "", ""
     table["indoor"], table["no_groundtruth"], table["lowfps"], table["chunk"] = False, False, True, 0
     return table
 
@@ -101,7 +101,7 @@ def run(ctx: Context) -> None:
     for group, images in groups.items():
         group_dir = out / group
         group_dir.mkdir()
-        table = group_table(group, images, group_dir, ctx.section, ctx.config["crs"], centroid)
+        table = group_table(group, images, group_dir, ctx.config["crs"], centroid)
         write_table(group_dir / "metadata.csv", table)
         ctx.report[group] = {"photos": len(table), "located": int(table.location_valid.sum())}
         log.info(f"Pictures/{group}: {len(table)} photos, {int(table.location_valid.sum())} with GPS")
@@ -113,7 +113,7 @@ STEP = Step(
     name="prepare_pictures",
     doc="register photo groups (a folder = a camera), read their EXIF GPS",
     run=run,
-    config_keys=("prepare_pictures", "crs"),
+    config_keys=("crs",),
     inputs=("Pictures",),
     reads=("centroid.txt",),
     writes=("pictures",),

@@ -1,7 +1,7 @@
 """prepare_videos: frames and a per-frame metadata table for every video in Videos/.
 
 Writes `videos/<stem>/`: frames/<000123>.jpg (all frames, or the low-fps ones with save_space),
-metadata.csv (rdc.io.metadata.COLUMNS), lowfps.txt and chunks/chunk_NNN.txt (frame names).
+metadata.csv (rdc.io.metadata.COLUMNS), source.txt (the video's path), lowfps.txt and chunks/chunk_NNN.txt (frame names).
 Videos in Videos/no_groundtruth/ help the mapping but get no ground truth.
 """
 
@@ -83,6 +83,7 @@ def run(ctx: Context) -> None:
         extract_frames(video, video_dir / "frames", wanted, section["jpeg_quality"], lambda _: bar.update())
         bar.close()
         write_table(video_dir / "metadata.csv", table)
+        (video_dir / "source.txt").write_text(str(video.resolve()) + "\n")
         (video_dir / "lowfps.txt").write_text("\n".join(table.loc[table.lowfps, "name"]) + "\n")
         (video_dir / "chunks").mkdir()
         for chunk, rows in table.groupby("chunk"):

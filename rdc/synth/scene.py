@@ -65,6 +65,10 @@ class Scene:
 
 
 class TextureMaker:
+    """Each texture takes its own cell of a photograph: no two faces ever show the same pixels."""
+
+    CELL_PX = 300
+
     def __init__(self, rng: np.random.Generator):
         import skimage
 
@@ -75,23 +79,43 @@ class TextureMaker:
             image = np.asarray(Image.open(data_dir / name).convert("RGB"))
             if min(image.shape[:2]) >= 128:
                 self.photos.append(image.astype(np.float32) / 255.0)
-        self.next_photo = int(rng.integers(len(self.photos)))
+        self.cells = []
+        for index, photo in enumerate(self.photos):
+            h, w = photo.shape[:2]
+            rows, cols = max(1, round(h / self.CELL_PX)), max(1, round(w / self.CELL_PX))
+            for r in range(rows):
+                for c in range(cols):
+                    self.cells.append((index, r * h // rows, c * w // cols, h // rows, w // cols))
+        order = rng.permutation(len(self.cells))
+        self.cells = [self.cells[i] for i in order]
+
+    def _source(self, aspect: float) -> np.ndarray:
+        """The largest crop of the next unused cell with this width/height aspect."""
+        if not self.cells:  # more faces than cells: a texture of unique noise instead
+            return self._noise(256, 256)
+        index, y0, x0, h, w = self.cells.pop()
+        crop_h = min(h, int(w / aspect))
+        crop_w = min(w, max(int(crop_h * aspect), 4))
+        crop_h = max(crop_h, 4)
+        return self.photos[index][y0:y0 + crop_h, x0:x0 + crop_w]
+
+    def _noise(self, width_px: int, height_px: int) -> np.ndarray:
+        """Band-pass colour noise: unique detail at several scales."""
+        noise = np.zeros((height_px, width_px, 3), np.float32)
+        for sigma, weight in ((1.0, 0.35), (3.0, 0.4), (9.0, 0.5)):
+            layer = cv2.GaussianBlur(self.rng.normal(0, 1, (height_px, width_px, 3)).astype(np.float32),
+                                     (0, 0), sigma)
+            noise += weight * layer / max(float(layer.std()), 1e-6)
+        return np.clip(0.5 + 0.12 * noise, 0, 1)
 
     def make(self, width_px: int, height_px: int) -> np.ndarray:
         rng = self.rng
         width_px, height_px = max(int(width_px), 8), max(int(height_px), 8)
-        photo = self.photos[self.next_photo % len(self.photos)]
-        self.next_photo += 1
-        ph, pw = photo.shape[:2]
-        aspect = width_px / height_px
-        crop_h = int(min(ph, pw / aspect) * rng.uniform(0.45, 1.0))
-        crop_w = max(int(crop_h * aspect), 8)
-        crop_h, crop_w = max(min(crop_h, ph), 8), min(crop_w, pw)
-        y0, x0 = rng.integers(0, ph - crop_h + 1), rng.integers(0, pw - crop_w + 1)
-        texture = cv2.resize(photo[y0:y0 + crop_h, x0:x0 + crop_w], (width_px, height_px),
-                             interpolation=cv2.INTER_AREA)
+        texture = cv2.resize(self._source(width_px / height_px), (width_px, height_px),
+                             interpolation=cv2.INTER_CUBIC)
         mix = np.eye(3) * rng.uniform(0.6, 1.0) + rng.uniform(0.0, 0.35, (3, 3))
         texture = np.clip(texture @ mix.T / mix.sum(axis=1).max() * 1.2, 0, 1)
+        texture = 0.8 * texture + 0.2 * self._noise(width_px, height_px)
         self._add_marks(texture)
         return cv2.GaussianBlur(texture, (0, 0), 0.7).astype(np.float32)
 

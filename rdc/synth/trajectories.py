@@ -31,11 +31,11 @@ def photo_poses(grid_n: int, orbit_n: int, half_extent_m: float = 9.0) -> np.nda
     for x in np.linspace(-half_extent_m, half_extent_m, grid_n):
         for y in np.linspace(-half_extent_m, half_extent_m, grid_n):
             poses.append(_pose((x, y, 15.0), (0.55 * x, 0.55 * y, 0.0)))
-    rings = [(15.0, 5.0, 0.0)] if orbit_n <= 16 else [(15.0, 5.0, 0.0), (11.5, 2.5, 0.5)]
+    rings = [(14.0, 9.0, 0.0)] if orbit_n <= 16 else [(14.0, 9.0, 0.0), (12.0, 5.5, 0.5)]
     per_ring = orbit_n // len(rings)
     for radius, height, phase in rings:
         for angle in np.linspace(0, 2 * np.pi, per_ring, endpoint=False) + phase:
-            poses.append(_pose((radius * np.cos(angle), radius * np.sin(angle), height), (0, 0, 1.5)))
+            poses.append(_pose((radius * np.cos(angle), radius * np.sin(angle), height), (0, 0, 0.5)))
     return np.array(poses)
 
 

@@ -1,0 +1,86 @@
+"""COLMAP databases and models through pycolmap: feature extraction per camera, pair matching,
+models read and written, poses-only models."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from rdc.geometry.camera import CameraModel
+
+log = logging.getLogger("rdc.io.colmap")
+CPU = pycolmap.Device.cpu
+
+
+def extraction_options(max_image_size: int, max_num_features: int) -> pycolmap.FeatureExtractionOptions:
+    options = pycolmap.FeatureExtractionOptions()
+    options.max_image_size = max_image_size
+    options.sift.max_num_features = max_num_features
+    return options
+
+
+def extract_camera_group(database: Path, image_root: Path, names: list[str], camera: dict,
+                         options: pycolmap.FeatureExtractionOptions, camera_mask: Path | None = None,
+                         existing_camera_id: int = -1) -> None:
+    """SIFT for `names`, all sharing one camera (`camera`: model and optional params string)."""
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera["model"]
+    if camera.get("params"):
+        reader.camera_params = camera["params"]
+    if camera_mask is not None:
+        reader.camera_mask_path = str(camera_mask)
+    if existing_camera_id >= 0:
+        reader.existing_camera_id = existing_camera_id
+    pycolmap.extract_features(database, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=options, device=CPU)
+
+
+def match_pairs(database: Path, pairs: list[tuple[str, str]], pairs_file: Path) -> None:
+    """Match and verify exactly these image pairs (names as in the database)."""
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    options = pycolmap.ImportedPairingOptions()
+    options.match_list_path = str(pairs_file)
+    pycolmap.match_image_pairs(database, pairing_options=options, device=CPU)
+
+
+def image_ids(database: Path) -> dict[str, int]:
+    db = pycolmap.Database.open(str(database))
+    try:
+        return {image.name: image.image_id for image in db.read_all_images()}
+    finally:
+        db.close()
+
+
+def cam_from_world(image: pycolmap.Image) -> np.ndarray:
+    return np.asarray(image.cam_from_world().matrix())
+
+
+def model_poses(reconstruction: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    """{image name: 3x4 cam_from_world} of the registered images."""
+    return {reconstruction.image(i).name: cam_from_world(reconstruction.image(i))
+            for i in reconstruction.reg_image_ids()}
+
+
+def model_cameras(reconstruction: pycolmap.Reconstruction) -> dict[str, CameraModel]:
+    return {reconstruction.image(i).name: CameraModel.from_pycolmap(reconstruction.image(i).camera)
+            for i in reconstruction.reg_image_ids()}
+
+
+def write_model(reconstruction: pycolmap.Reconstruction, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    reconstruction.write(str(folder))
+
+
+def poses_only_model(camera: CameraModel, poses: dict[str, np.ndarray]) -> pycolmap.Reconstruction:
+    """A model holding one camera and posed images without points (a video's trajectory)."""
+    reconstruction = pycolmap.Reconstruction()
+    colmap_camera = camera.to_pycolmap()
+    colmap_camera.camera_id = 1
+    reconstruction.add_camera_with_trivial_rig(colmap_camera)
+    for image_id, (name, pose) in enumerate(sorted(poses.items()), start=1):
+        image = pycolmap.Image(name=name, camera_id=1, image_id=image_id)
+        reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(pose)[:3, :4]))
+    return reconstruction

@@ -1,0 +1,179 @@
+"""sfm: the thorough reconstruction of the sampled frames (pycolmap, CPU).
+
+One camera per photo group and per video (shared intrinsics); known intrinsics from the metadata as
+priors or fixed. Writes `sfm/`: database.db, model/ (the largest model, COLMAP binary), models.json
+(size of every model found), pairs.txt when pairs were chosen by rdc.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pandas as pd
+import pycolmap
+from scipy.spatial import cKDTree
+
+from rdc.errors import UserError
+from rdc.io.colmap import CPU, extract_camera_group, extraction_options, match_pairs, write_model
+from rdc.io.metadata import read_table
+from rdc.step import Context, Step
+
+log = logging.getLogger("rdc.sfm")
+
+
+def load_metadata(workspace: Path) -> pd.DataFrame:
+    tables = [read_table(p) for folder in ("pictures", "videos")
+              for p in sorted((workspace / folder).glob("*/metadata.csv"))]
+    return pd.concat(tables, ignore_index=True)
+
+
+def camera_for(rows: pd.DataFrame, default_model: str) -> dict:
+    """{'model', 'params'} of a sequence: from its metadata when known, else the config's model."""
+    known = rows[(rows.camera_model != "") & (rows.camera_params != "")]
+    if len(known):
+        params = ",".join(str(known.camera_params.iloc[0]).split())
+        return {"model": known.camera_model.iloc[0], "params": params, "known": True}
+    return {"model": default_model, "params": "", "known": False}
+
+
+def mask_for(ctx: Context, sequence: str, is_video: bool) -> Path | None:
+    """A user mask for a whole camera: Masks/Videos/<stem>.png or Masks/Pictures/<group>.png."""
+    path = ctx.input("Masks") / ("Videos" if is_video else "Pictures") / f"{sequence}.png"
+    return path if path.is_file() else None
+
+
+def spatial_pairs(frames: pd.DataFrame, neighbours: int, sequential: int) -> list[tuple[str, str]]:
+    """Each image with its nearest by GPS position and its neighbours in its own sequence."""
+    pairs = set()
+    located = frames[frames.location_valid.astype(bool)]
+    if len(located) > 1:
+        tree = cKDTree(located[["x", "y", "z"]].to_numpy(float))
+        _, nearest = tree.query(located[["x", "y", "z"]].to_numpy(float), k=min(neighbours + 1, len(located)))
+        names = located.image.to_numpy()
+        for i, row in enumerate(nearest):
+            pairs.update(tuple(sorted((names[i], names[j]))) for j in row if j != i)
+    for _, rows in frames.groupby("sequence"):
+        names = rows.sort_values("frame").image.to_numpy()
+        for i in range(len(names)):
+            pairs.update(tuple(sorted((names[i], names[j]))) for j in range(i + 1, min(i + 1 + sequential, len(names))))
+    return sorted(pairs)
+
+
+def choose_matcher(section: dict, frames: pd.DataFrame) -> str:
+    if section["matcher"] != "auto":
+        return section["matcher"]
+    if len(frames) <= section["exhaustive_max_images"]:
+        return "exhaustive"
+    return "spatial" if frames.location_valid.astype(bool).mean() > 0.5 else "sequential"
+
+
+def match(ctx: Context, database: Path, frames: pd.DataFrame, out: Path) -> str:
+    section = ctx.section
+    matcher = choose_matcher(section, frames)
+    log.info(f"matching {len(frames)} images ({matcher})")
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, device=CPU)
+    elif matcher == "sequential":
+        options = pycolmap.SequentialPairingOptions()
+        options.overlap = section["sequential_overlap"]
+        pycolmap.match_sequential(database, pairing_options=options, device=CPU)
+    elif matcher == "spatial":
+        pairs = spatial_pairs(frames, section["spatial_neighbors"], section["sequential_overlap"])
+        match_pairs(database, pairs, out / "pairs.txt")
+    elif matcher == "vocab_tree":
+        if not section["vocab_tree_path"] or not Path(section["vocab_tree_path"]).is_file():
+            raise UserError("sfm.vocab_tree_path: give the vocabulary tree file for matcher vocab_tree")
+        options = pycolmap.VocabTreePairingOptions()
+        options.vocab_tree_path = section["vocab_tree_path"]
+        pycolmap.match_vocabtree(database, pairing_options=options, device=CPU)
+    return matcher
+
+
+def map_images(ctx: Context, database: Path, fixed_camera_ids: list[int], out: Path) -> dict:
+    section = ctx.section
+    models_dir = out / "models"
+    models_dir.mkdir()
+    if section["mapper"] == "global":
+        models = pycolmap.global_mapping(database, ctx.workspace.root, models_dir)
+    else:
+        options = pycolmap.IncrementalPipelineOptions()
+        options.min_model_size = min(section["min_model_size"], 3)
+        options.random_seed = section["seed"]
+        if fixed_camera_ids:
+            options.constant_cameras = fixed_camera_ids
+        models = pycolmap.incremental_mapping(database, ctx.workspace.root, models_dir, options=options)
+    return models
+
+
+def run(ctx: Context) -> None:
+    section = ctx.section
+    ws = ctx.workspace.root
+    sampled = pd.read_csv(ctx.read("sampling") / "sampled.csv", dtype={"name": str, "sequence": str})
+    metadata = load_metadata(ws)
+    frames = metadata.merge(sampled[["image"]], on="image")
+    if len(frames) < 3:
+        raise UserError(f"only {len(frames)} frames were sampled: the reconstruction needs at least 3")
+    out = ctx.output("sfm", directory=True)
+    database = out / "database.db"
+    options = extraction_options(section["max_image_size"], section["max_num_features"])
+    fixed = []
+    for sequence, rows in ctx.progress(list(frames.groupby("sequence", sort=False)), "features", unit="camera"):
+        camera = camera_for(rows, section["camera_model"])
+        is_video = bool((rows.fps > 0).any())
+        extract_camera_group(database, ws, rows.image.tolist(), camera, options, mask_for(ctx, sequence, is_video))
+        if camera["known"] and section["known_intrinsics"] == "fixed":
+            fixed.append(_camera_id_of(database, rows.image.iloc[0]))
+    matcher = match(ctx, database, frames, out)
+    models = map_images(ctx, database, fixed, out)
+    sizes = sorted(((int(i), rec.num_reg_images()) for i, rec in models.items()), key=lambda x: -x[1])
+    if not sizes or sizes[0][1] < 3:
+        raise UserError(f"the reconstruction failed ({sizes[0][1] if sizes else 0} images registered of "
+                        f"{len(frames)}): the frames may not overlap; try more photos, matcher exhaustive, "
+                        "or a larger sample_frames.total_frames")
+    best = models[sizes[0][0]]
+    registered = best.num_reg_images()
+    if registered < 0.5 * len(frames):
+        log.warning(f"the largest model holds {registered} of {len(frames)} images (other models: "
+                    f"{[s for _, s in sizes[1:]]}); the scene may be cut in parts: add photos that link them")
+    if section["final_bundle_adjustment"]:
+        options = pycolmap.BundleAdjustmentOptions()
+        options.refine_principal_point = section["refine_principal_point"]
+        options.print_summary = False
+        pycolmap.bundle_adjustment(best, options)
+    write_model(best, out / "model")
+    _remove_tree(out / "models")
+    report = {"images": len(frames), "registered": registered, "matcher": matcher,
+              "models": [s for _, s in sizes], "points3D": best.num_points3D(),
+              "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
+              "not_registered": sorted(set(frames.image) - {best.image(i).name for i in best.reg_image_ids()})}
+    (out / "models.json").write_text(json.dumps(report, indent=2))
+    ctx.report.update({k: v for k, v in report.items() if k != "not_registered"})
+    log.info(f"sfm: {registered}/{len(frames)} images, {best.num_points3D()} points, "
+             f"{report['mean_reprojection_error_px']:.2f} px")
+
+
+def _camera_id_of(database: Path, image_name: str) -> int:
+    db = pycolmap.Database.open(str(database))
+    try:
+        return int(db.read_image_with_name(image_name).camera_id)
+    finally:
+        db.close()
+
+
+def _remove_tree(path: Path) -> None:
+    import shutil
+
+    shutil.rmtree(path, ignore_errors=True)
+
+
+STEP = Step(
+    name="sfm",
+    doc="structure from motion of the sampled frames (SIFT, matching, incremental or global mapping)",
+    run=run,
+    config_keys=("sfm",),
+    inputs=("Masks",),
+    reads=("sampling", "pictures", "videos"),
+    writes=("sfm",),
+)
