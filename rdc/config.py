@@ -110,6 +110,15 @@ SCHEMA: dict[str, Any] = {
         "refine_principal_point": _opt(True, bool, "include the principal point in that refinement"),
         "keep_database": _opt(False, bool, "keep the localization database (large) for inspection"),
     },
+    "filter_trajectories": {
+        "filter_time": _opt(1.0, float, "Savitzky-Golay window length in seconds", min=0.0),
+        "polynomial_order": _opt(2, int, "Savitzky-Golay polynomial order", min=0, max=5),
+        "threshold_t": _opt(0.1, float, "outlier when the centre is this far (m) from the smoothed one",
+                            min=0.0),
+        "threshold_r": _opt(0.02, float, "outlier when the rotation is this far (rad) from the smoothed one",
+                            min=0.0),
+        "smooth": _opt(True, bool, "export the smoothed poses (else raw poses, outliers interpolated)"),
+    },
 }
 
 _TYPE_NAMES = {int: "int", float: "float", str: "str", bool: "bool", list: "list", dict: "mapping"}

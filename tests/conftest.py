@@ -32,3 +32,12 @@ def synth_small_ingested(synth_small):
     config = load_config(synth_small / "scene.yaml")
     Pipeline(config).run(until="prepare_videos")
     return config
+
+
+@pytest.fixture(scope="session")
+def synth_small_localized(synth_small_ingested):
+    """The small scene through filter_trajectories (SfM, georegistration, localization)."""
+    from rdc.pipeline import Pipeline
+
+    Pipeline(synth_small_ingested).run(until="filter_trajectories")
+    return synth_small_ingested

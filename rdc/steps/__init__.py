@@ -1,6 +1,6 @@
 """Pipeline steps, one module each, in pipeline order. A step never imports another step."""
 
-from rdc.steps import (georegister, localize_videos, prepare_lidar, prepare_pictures, prepare_videos,
+from rdc.steps import (filter_trajectories, georegister, localize_videos, prepare_lidar, prepare_pictures, prepare_videos,
                        sample_frames, sfm)
 
 ALL_STEPS = [
@@ -11,4 +11,5 @@ ALL_STEPS = [
     sfm.STEP,
     georegister.STEP,
     localize_videos.STEP,
+    filter_trajectories.STEP,
 ]

@@ -128,7 +128,7 @@ def run(ctx: Context) -> None:
     matcher = match(ctx, database, frames, out)
     models = map_images(ctx, database, fixed, out)
     sizes = sorted(((int(i), rec.num_reg_images()) for i, rec in models.items()), key=lambda x: -x[1])
-    if not sizes or sizes[0][1] < 3:
+    if not sizes or sizes[0][1] < min(section["min_model_size"], len(frames)):
         raise UserError(f"the reconstruction failed ({sizes[0][1] if sizes else 0} images registered of "
                         f"{len(frames)}): the frames may not overlap; try more photos, matcher exhaustive, "
                         "or a larger sample_frames.total_frames")

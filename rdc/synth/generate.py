@@ -134,7 +134,7 @@ def _photo_gps(seq: trajectories.Sequence, rng: np.random.Generator, noise: GpsN
     return projected_to_wgs84(centers + error + GEO_ORIGIN, CRS)
 
 
-def _render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: Path, truth_dir: Path,
+def render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: Path, truth_dir: Path,
                      rng: np.random.Generator):
     seq_dir = _write_truth(seq, truth_dir)
     writer = None
@@ -182,7 +182,7 @@ def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_no
     o3d.io.write_triangle_mesh(str(truth_dir / "mesh.ply"), scene.to_open3d())
     sequences = sequences_for(config)
     for seq in sequences:
-        _render_sequence(renderer, seq, input_dir, truth_dir, rng)
+        render_sequence(renderer, seq, input_dir, truth_dir, rng)
         if seq.kind == "video":
             table = noisy_metadata(seq, rng, GpsNoise())
             table.to_csv(input_dir / "Videos" / f"{seq.name}_metadata.csv", index=False)
