@@ -110,6 +110,27 @@ SCHEMA: dict[str, Any] = {
         "refine_principal_point": _opt(True, bool, "include the principal point in that refinement"),
         "keep_database": _opt(False, bool, "keep the localization database (large) for inspection"),
     },
+    "register_lidar": {
+        "manual_matrix": _opt(None, str, "a 4x4 text file (CloudCompare) or MeshLab .mlp taking the "
+                              "reconstruction onto the cloud; replaces the automatic registration",
+                              nullable=True, is_path=True),
+        "initial_distance_m": _opt(2.0, float, "first ICP correspondence distance (georegistration error)",
+                                   min=1e-3),
+        "final_distance_m": _opt(0.02, float, "last point-to-plane ICP distance (2-3x the cloud noise)",
+                                 min=1e-4),
+        "max_iterations": _opt(50, int, "ICP iterations per scale", min=1),
+        "max_scale_change": _opt(0.2, float, "ICP diverged if the scale moves more than this from a "
+                                 "georegistered start", min=0.0),
+        "coverage_distance_m": _opt(0.1, float, "a reconstruction point farther from the cloud is unscanned",
+                                    min=1e-4),
+        "coverage_cell_m": _opt(2.0, float, "cell size of the unscanned-area warnings", min=0.01),
+        "lidar_overlap_radius_m": _opt(0.5, float, "radius of the cloud-near-reconstruction overlap ratio",
+                                       min=1e-3),
+        "global_voxels": _opt(40, int, "global search: the cloud's robust radius in voxels", min=5),
+        "global_scale_factors": _opt([0.5, 0.7, 1.0, 1.4, 2.0], list, "global search: scales tried around "
+                                     "the ratio of robust extents"),
+        "global_ransac_iterations": _opt(200000, int, "global search: RANSAC iterations per scale", min=100),
+    },
     "filter_trajectories": {
         "filter_time": _opt(1.0, float, "Savitzky-Golay window length in seconds", min=0.0),
         "polynomial_order": _opt(2, int, "Savitzky-Golay polynomial order", min=0, max=5),

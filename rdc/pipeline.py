@@ -74,6 +74,12 @@ class Pipeline:
     def _input_digests(self, step: Step) -> dict[str, str]:
         digests = {f"input:{rel}": digest(Path(self.config["input"]) / rel) for rel in step.inputs}
         digests.update({artifact: digest(self.workspace.path(artifact)) for artifact in step.reads})
+        for key in step.config_files:
+            value = self.config
+            for part in key.split("."):
+                value = value.get(part) if isinstance(value, dict) else None
+            if value:
+                digests[f"file:{key}"] = digest(Path(value))
         return digests
 
     # --- state ----------------------------------------------------------------------------------

@@ -25,6 +25,8 @@ class Step:
     # Workspace-relative artifacts the step reads and writes.
     reads: tuple[str, ...] = ()
     writes: tuple[str, ...] = ()
+    # Dotted config keys holding paths of files the step reads (a manual fix the user drops in).
+    config_files: tuple[str, ...] = ()
 
 
 @dataclass

@@ -41,3 +41,11 @@ def synth_small_localized(synth_small_ingested):
 
     Pipeline(synth_small_ingested).run(until="filter_trajectories")
     return synth_small_ingested
+
+
+@pytest.fixture(scope="session")
+def synth_small_registered(synth_small_localized):
+    from rdc.pipeline import Pipeline
+
+    Pipeline(synth_small_localized).run(until="register_lidar")
+    return synth_small_localized

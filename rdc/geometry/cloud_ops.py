@@ -69,3 +69,47 @@ def multiscale_icp(source: np.ndarray, target: np.ndarray, max_distance_m: float
             o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations))
         transform = np.asarray(result.transformation)
     return transform, float(result.fitness), float(result.inlier_rmse)
+
+
+def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(omega).as_matrix()
+
+
+def point_to_plane_icp_with_scale(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray,
+                                  init: np.ndarray, max_distance: float, iterations: int = 30,
+                                  tree: cKDTree | None = None) -> tuple[np.ndarray, float, float]:
+    """Similarity ICP minimizing point-to-plane distances with Tukey weights: (4x4, fitness, rmse).
+
+    open3d's point-to-plane estimation is rigid only; point-to-point with scale is biased by the
+    target's sampling (a sparse scan pulls the source towards its points). Gauss-Newton on
+    n . (s R p + t - q) with the update expressed about the source centroid keeps scale well posed."""
+    tree = tree or cKDTree(target)
+    transform = np.asarray(init, float).copy()
+    fitness, rmse = 0.0, np.inf
+    for _ in range(iterations):
+        moved = source @ transform[:3, :3].T + transform[:3, 3]
+        distance, index = tree.query(moved, distance_upper_bound=max_distance, workers=-1)
+        valid = np.isfinite(distance)
+        fitness = float(valid.mean())
+        if valid.sum() < 10:
+            break
+        p, q, n = moved[valid], target[index[valid]], target_normals[index[valid]]
+        center = p.mean(axis=0)
+        rel = p - center
+        residual = np.einsum("ij,ij->i", n, p - q)
+        weight = np.clip(1 - (residual / max_distance) ** 2, 0, None) ** 2
+        jacobian = np.hstack([np.cross(rel, n), n, np.einsum("ij,ij->i", n, rel)[:, None]])
+        lhs = (jacobian * weight[:, None]).T @ jacobian
+        rhs = -(jacobian * weight[:, None]).T @ residual
+        step = np.linalg.solve(lhs + 1e-9 * np.eye(7), rhs)
+        update_linear = (1 + step[6]) * _rotation_from_vector(step[:3])
+        update = np.eye(4)
+        update[:3, :3] = update_linear
+        update[:3, 3] = center + step[3:6] - update_linear @ center
+        transform = update @ transform
+        rmse = float(np.sqrt(np.average(residual ** 2, weights=weight + 1e-12)))
+        if np.abs(step).max() < 1e-7:
+            break
+    return transform, fitness, rmse

@@ -1,0 +1,97 @@
+"""register_lidar against the synthetic truth, and its manual override."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import yaml
+
+from rdc.errors import UserError
+from rdc.geometry.sim3 import Sim3, umeyama
+from rdc.io.poses import read_poses_txt
+from rdc.pipeline import Pipeline
+
+
+def true_lidar_from_model(root: Path, ws: Path) -> tuple[Sim3, np.ndarray]:
+    """From the photos' true centres: model -> scene (best Sim3), then scene -> local lidar frame."""
+    reconstruction = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
+    names = (root / "truth" / "dslr" / "frames.txt").read_text().split()
+    poses = read_poses_txt(root / "truth" / "dslr" / "cam_from_world.txt")
+    est, ref = [], []
+    for name, pose in zip(names, poses):
+        image = reconstruction.find_image_with_name(f"pictures/dslr/{name}.jpg")
+        if image is not None:
+            est.append(image.projection_center())
+            ref.append(-pose[:, :3].T @ pose[:, 3])
+    geo = yaml.safe_load((root / "truth" / "geo.yaml").read_text())
+    local_from_scene = Sim3(1.0, np.eye(3), np.array(geo["origin_m"]) - np.loadtxt(ws / "centroid.txt"))
+    return local_from_scene.compose(umeyama(np.array(est), np.array(ref))), np.array(est)
+
+
+def test_registration_from_gps_matches_the_truth(synth_small, synth_small_registered, capsys):
+    ws = Path(synth_small_registered["workspace"])
+    estimated = Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
+    truth, centers = true_lidar_from_model(synth_small, ws)
+    displacement = np.linalg.norm(estimated.apply(centers) - truth.apply(centers), axis=1)
+    rotation = np.degrees(np.arccos(np.clip((np.trace(estimated.rotation @ truth.rotation.T) - 1) / 2, -1, 1)))
+    scale_error = abs(estimated.scale / truth.scale - 1)
+    with capsys.disabled():
+        print(f"\nregistration vs truth: camera displacement median {np.median(displacement) * 1000:.1f} mm, "
+              f"rotation {rotation:.4f} deg, scale {scale_error * 100:.4f} %")
+    assert np.median(displacement) < 0.01
+    assert rotation < 0.05
+    assert scale_error < 0.001
+    report = json.loads((ws / "registration" / "report.json").read_text())
+    assert report["method"] == "icp_from_gps" and report["overlap_model_in_lidar"] > 0.8
+    assert (ws / "registration" / "report.png").stat().st_size > 20_000
+    assert (ws / "registration" / "aligned.mlp").read_text().count("<MLMesh") == 2
+
+
+def _with_manual(config, matrix_path):
+    section = dict(config["register_lidar"], manual_matrix=str(matrix_path))
+    return dict(config, register_lidar=section)
+
+
+def test_manual_matrix_replaces_the_automatic_one_and_a_change_makes_it_stale(
+        synth_small_registered, tmp_path):
+    ws = Path(synth_small_registered["workspace"])
+    automatic = np.loadtxt(ws / "registration" / "lidar_from_model.txt")
+    manual = tmp_path / "lidar_from_model.txt"
+    np.savetxt(manual, automatic)
+    config = _with_manual(synth_small_registered, manual)
+    pipeline = Pipeline(config)
+    assert pipeline.state("register_lidar").reason.startswith("config changed")
+    pipeline.run(only="register_lidar")
+    assert np.allclose(np.loadtxt(ws / "registration" / "lidar_from_model.txt"), automatic)
+    assert pipeline.state("register_lidar").state == "done"
+    shifted = automatic.copy()
+    shifted[:3, 3] += 0.01
+    np.savetxt(manual, shifted)
+    assert pipeline.state("register_lidar").reason == "input file:register_lidar.manual_matrix changed"
+    Pipeline(synth_small_registered).run(only="register_lidar")  # back to the automatic result
+
+
+@pytest.mark.parametrize("matrix, message", [
+    (np.diag([1.0, 1.0, 2.0, 1.0]), "not a similarity"),
+    (np.diag([1.0, 1.0, -1.0, 1.0]), "determinant"),
+    (np.vstack([np.eye(4)[:3], [0, 0, 1, 1]]), "last row"),
+])
+def test_wrong_manual_matrix_is_a_clear_error(synth_small_registered, tmp_path, matrix, message):
+    path = tmp_path / "bad.txt"
+    np.savetxt(path, matrix)
+    with pytest.raises(UserError, match=message):
+        Pipeline(_with_manual(synth_small_registered, path)).run(only="register_lidar")
+
+
+def test_manual_matrix_from_a_meshlab_project(tmp_path):
+    from rdc.io.meshlab import write_mlp
+    from rdc.steps.register_lidar import read_manual_matrix
+
+    matrix = Sim3(1.5, np.eye(3), np.array([1.0, 2.0, 3.0])).matrix()
+    write_mlp(tmp_path / "a.mlp", [("cloud", "cloud.ply", np.eye(4)), ("reconstruction", "r.ply", matrix)])
+    assert np.allclose(read_manual_matrix(tmp_path / "a.mlp"), matrix)
+    (tmp_path / "short.txt").write_text("1 0 0 0 1 0")
+    with pytest.raises(UserError, match="expected 16 numbers"):
+        read_manual_matrix(tmp_path / "short.txt")
