@@ -97,7 +97,8 @@ SCHEMA: dict[str, Any] = {
                                  min=0.0, max=1.0),
     },
     "localize_videos": {
-        "reference_frames": _opt(3, int, "registered neighbour frames each frame is matched with", min=1),
+        "reference_frames": _opt(3, int, "registered frames on each side a frame is matched with when the "
+                                 "nearest one on each side was not enough", min=1),
         "model_neighbors": _opt(6, int, "model images each low-fps frame is matched with (nearest in time "
                                 "and in space)", min=1),
         "min_inliers": _opt(30, int, "PnP inliers needed to accept a frame's pose", min=6),
@@ -130,6 +131,30 @@ SCHEMA: dict[str, Any] = {
         "global_scale_factors": _opt([0.5, 0.7, 1.0, 1.4, 2.0], list, "global search: scales tried around "
                                      "the ratio of robust extents"),
         "global_ransac_iterations": _opt(200000, int, "global search: RANSAC iterations per scale", min=100),
+    },
+    "occlusion_mesh": {
+        "mesh_resolution_m": _opt(0.0, float, "cloud subsampling for the mesh (0: twice the median spacing)",
+                                  min=0.0),
+        "visibility_distance_m": _opt(0.1, float, "a cloud point takes the visibility of a reconstruction "
+                                      "point this close", min=1e-4),
+        "poisson_max_depth": _opt(11, int, "largest octree depth of the Poisson reconstruction", min=6, max=13),
+        "poisson_density_quantile": _opt(0.002, float, "vertices of lower Poisson density are trimmed",
+                                         min=0.0, max=0.5),
+        "max_triangle_distance": _opt(3.0, float, "triangles farther from the cloud than this many local "
+                                      "point spacings (at least resolutions) are removed", min=0.5),
+        "splat_threshold_m": _opt(0.05, float, "cloud points farther than this from the mesh become splats",
+                                  min=0.0),
+        "max_splat_size_m": _opt(0.1, float, "largest splat half size", min=1e-4),
+    },
+    "render_depth": {
+        "occlusion_depth_threshold_m": _opt(0.01, float, "a cloud point is visible when at most this far "
+                                            "behind the occlusion surface", min=0.0),
+        "without_occluder": _opt("drop", str, "cloud points in pixels where the occlusion geometry has a "
+                                 "hole: dropped (safe) or kept", choices=("drop", "keep")),
+        "boundary_mask_px": _opt(1, int, "mask ground truth this many pixels around occlusion depth jumps "
+                                 "(0: no mask)", min=0),
+        "boundary_relative_depth": _opt(0.02, float, "a jump: depth range over the neighbourhood above "
+                                        "this fraction of the depth", min=0.0),
     },
     "filter_trajectories": {
         "filter_time": _opt(1.0, float, "Savitzky-Golay window length in seconds", min=0.0),

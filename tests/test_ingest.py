@@ -194,7 +194,7 @@ def test_sampling_beats_uniform_in_time_and_picks_exactly(synth_small, tmp_path,
     root = _scene_copy(synth_small, tmp_path, "sample_frames:\n  total_frames: 52\n")
     config = load_config(root / "scene.yaml")
     ws = root / "workspace"
-    assert Pipeline(config).run()[-1] == "sample_frames"
+    assert Pipeline(config).run(until="sample_frames")[-1] == "sample_frames"
     frames = (ws / "sampling" / "frames.txt").read_text().split()
     assert len(frames) == 52 and len(set(frames)) == 52
     assert sum(f.startswith("pictures/") for f in frames) == 28

@@ -1,7 +1,7 @@
 """Pipeline steps, one module each, in pipeline order. A step never imports another step."""
 
-from rdc.steps import (filter_trajectories, georegister, localize_videos, prepare_lidar, prepare_pictures,
-                       prepare_videos, register_lidar, sample_frames, sfm)
+from rdc.steps import (filter_trajectories, georegister, localize_videos, occlusion_mesh, prepare_lidar,
+                       prepare_pictures, prepare_videos, register_lidar, render_depth, sample_frames, sfm)
 
 ALL_STEPS = [
     prepare_lidar.STEP,
@@ -13,4 +13,6 @@ ALL_STEPS = [
     localize_videos.STEP,
     filter_trajectories.STEP,
     register_lidar.STEP,
+    occlusion_mesh.STEP,
+    render_depth.STEP,
 ]

@@ -253,19 +253,20 @@ def sequential_pass(ctx, table, reconstruction, database_path, camera, poses, ob
     for frame, name, image_name in ctx.progress(todo[["frame", "name", "image"]].itertuples(index=False),
                                                 f"localizing {table.sequence.iloc[0]}", total=len(todo),
                                                 unit="frame"):
-        references = []
-        if last is not None:
-            references.append(last)
-        position = np.searchsorted(anchor_frames, frame)
-        around = [anchor_images[i] for i in (position - 1, position) if 0 <= i < len(anchor_images)]
-        for anchor in around[: section["reference_frames"]]:
-            if anchor not in cache:
-                cache[anchor] = model_reference(reconstruction, database, anchor)
-                while len(cache) > 2 * section["reference_frames"]:
-                    cache.popitem(last=False)
-            references.append(cache[anchor])
         gray = reader(int(frame), image_name)
-        result = None if gray is None else localizer.localize(gray, references[: section["reference_frames"] + 1])
+        result = None
+        if gray is not None:
+            position = np.searchsorted(anchor_frames, frame)
+            # The previous frame and the nearest anchor on each side; on failure, more anchors.
+            for width in sorted({1, section["reference_frames"]}):
+                picks = [anchor_images[i] for i in range(position - width, position + width)
+                         if 0 <= i < len(anchor_images)]
+                references = ([last] if last is not None else []) + [
+                    _cached(cache, anchor, reconstruction, database, 4 * section["reference_frames"])
+                    for anchor in picks]
+                result = localizer.localize(gray, references)
+                if result is not None:
+                    break
         if result is None:
             rows.append({"frame": int(frame), "name": name, "source": "failed", "inliers": 0})
             last = None
@@ -277,6 +278,15 @@ def sequential_pass(ctx, table, reconstruction, database_path, camera, poses, ob
         rows.append({"frame": int(frame), "name": name, "source": "sequential", "inliers": inliers})
     database.close()
     return rows
+
+
+def _cached(cache: OrderedDict, anchor: str, reconstruction, database, size: int) -> Reference:
+    if anchor not in cache:
+        cache[anchor] = model_reference(reconstruction, database, anchor)
+        while len(cache) > size:
+            cache.popitem(last=False)
+    cache.move_to_end(anchor)
+    return cache[anchor]
 
 
 def _frame_source(ws: Path, table: pd.DataFrame):

@@ -1,0 +1,42 @@
+"""The depth renderer itself, fed the exact truth (mesh, poses, cameras): what it loses is its own."""
+
+import laspy
+import numpy as np
+import open3d as o3d
+import pytest
+
+from rdc.eval.truth import compare_depth
+from rdc.io.cameras import read_camera_yaml
+from rdc.io.poses import read_poses_txt
+from rdc.steps.render_depth import FrameRenderer
+
+
+@pytest.fixture(scope="module")
+def exact_renderer(synth_small):
+    las = laspy.read(synth_small / "input" / "Lidar" / "scan.las")
+    lidar_from_scene = np.loadtxt(synth_small / "truth" / "lidar_from_scene.txt")
+    xyz = np.stack([las.x, las.y, las.z], 1) - lidar_from_scene[:3, 3]
+    mesh = o3d.io.read_triangle_mesh(str(synth_small / "truth" / "mesh.ply"))
+    return FrameRenderer(xyz, [mesh], threshold_m=0.02)
+
+
+@pytest.mark.parametrize("sequence", ["dslr", "flight_orbit", "flight_pass"])  # flight_pass: OPENCV
+def test_ground_truth_from_exact_inputs(synth_small, exact_renderer, sequence, capsys):
+    seq = synth_small / "truth" / sequence
+    names = (seq / "frames.txt").read_text().split()
+    poses = read_poses_txt(seq / "cam_from_world.txt")
+    camera = read_camera_yaml(seq / "camera.yaml")
+    totals = {"pixels": 0, "gt": 0, "compared": 0, "within_1pct": 0, "ghost": 0}
+    for index in range(0, len(names), 6):
+        true_depth = np.load(seq / f"{names[index]}.npy")
+        occlusion = exact_renderer.occlusion(camera, poses[index])
+        hit = occlusion > 0
+        assert np.abs(occlusion[hit] - true_depth[hit]).max() < 1e-3  # float32 ray casting
+        depth = exact_renderer.ground_truth(camera, poses[index], occlusion)
+        for key, value in compare_depth(depth, true_depth).items():
+            totals[key] += value
+    within, ghost = totals["within_1pct"] / totals["compared"], totals["ghost"] / totals["gt"]
+    with capsys.disabled():
+        print(f"\n{sequence}: {totals['gt'] / totals['pixels']:.1%} of pixels with GT, {within:.3%} within 1 %, "
+              f"{ghost:.3%} ghosts")
+    assert within >= 0.995 and ghost < 0.001
