@@ -137,6 +137,8 @@ SCHEMA: dict[str, Any] = {
                                   min=0.0),
         "visibility_distance_m": _opt(0.1, float, "a cloud point takes the visibility of a reconstruction "
                                       "point this close", min=1e-4),
+        "add_reconstruction_points": _opt(True, bool, "mesh the reconstruction's reliable points with the "
+                                          "cloud, so that surfaces the scan missed still occlude"),
         "poisson_max_depth": _opt(11, int, "largest octree depth of the Poisson reconstruction", min=6, max=13),
         "poisson_density_quantile": _opt(0.002, float, "vertices of lower Poisson density are trimmed",
                                          min=0.0, max=0.5),

@@ -15,14 +15,14 @@ def console_stream():
 
 
 def setup_logging(verbosity: int = 0, log_file: str | None = None) -> None:
-    level = logging.WARNING if verbosity == 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    """Default: a line per step and its main figures; -v: details; -vv: also native libraries' logs."""
     root = logging.getLogger("rdc")
     root.handlers.clear()
     root.setLevel(logging.DEBUG)
     root.propagate = False
     console = logging.StreamHandler(console_stream())
-    console.setLevel(min(level, logging.INFO) if verbosity else logging.INFO)
-    console.setFormatter(logging.Formatter("%(message)s" if verbosity < 2 else
+    console.setLevel(logging.INFO if verbosity == 0 else logging.DEBUG)
+    console.setFormatter(logging.Formatter("%(message)s" if verbosity == 0 else
                                            "%(levelname)s %(name)s: %(message)s"))
     root.addHandler(console)
     if log_file:

@@ -49,3 +49,11 @@ def synth_small_registered(synth_small_localized):
 
     Pipeline(synth_small_localized).run(until="register_lidar")
     return synth_small_localized
+
+
+@pytest.fixture(scope="session")
+def synth_small_rendered(synth_small_registered):
+    from rdc.pipeline import Pipeline
+
+    Pipeline(synth_small_registered).run(until="render_depth")
+    return synth_small_registered

@@ -34,3 +34,20 @@ def test_missing_config_file(tmp_path):
 def test_verbosity_before_and_after_the_command(tmp_path):
     assert rdc("-v", "steps").returncode == 0
     assert rdc("steps", "-vv").returncode == 0
+
+
+def test_run_status_and_log_file(tmp_path, shared_data):
+    (tmp_path / "input" / "Lidar").mkdir(parents=True)
+    (tmp_path / "input" / "Lidar" / "simple.las").symlink_to(shared_data / "lidar" / "simple.las")
+    config = tmp_path / "scene.yaml"
+    config.write_text("input: input\n")
+    log = tmp_path / "run.log"
+    result = rdc("run", "--config", str(config), "--only", "prepare_lidar", "--log", str(log))
+    assert result.returncode == 0, result.stderr
+    assert "ran 1 step(s): prepare_lidar" in result.stdout
+    assert "prepare_lidar: done" in result.stderr  # the terminal keeps rdc's own lines
+    assert "prepare_lidar: done" in log.read_text()
+    status = rdc("status", "--config", str(config))
+    lines = dict(line.split(None, 1) for line in status.stdout.splitlines())
+    assert lines["prepare_lidar"].strip() == "done"
+    assert lines["sfm"].strip().startswith("pending")

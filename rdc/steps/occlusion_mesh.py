@@ -29,10 +29,13 @@ from rdc.step import Context, Step
 log = logging.getLogger("rdc.occlusion_mesh")
 
 
-def reconstruction_visibility(reconstruction: pycolmap.Reconstruction, lidar_from_model: Sim3):
+def reconstruction_visibility(reconstruction: pycolmap.Reconstruction, lidar_from_model: Sim3,
+                              min_track: int = 0, max_error_px: float = np.inf):
     """Model points in the lidar frame, their observing image ids (CSR), and camera centres by id."""
     xyz, offsets, ids = [], [0], []
     for point in reconstruction.points3D.values():
+        if point.track.length() < min_track or point.error > max_error_px:
+            continue
         xyz.append(point.xyz)
         seen = sorted({element.image_id for element in point.track.elements})
         ids.extend(seen)
@@ -139,6 +142,13 @@ def run(ctx: Context) -> None:
     model_xyz, model_offsets, model_ids, centers = reconstruction_visibility(reconstruction, lidar_from_model)
     offsets, ids = transfer_visibility(points, model_xyz, model_offsets, model_ids,
                                        section["visibility_distance_m"])
+    if section["add_reconstruction_points"]:
+        # Surfaces the cameras saw but the scan missed still have to occlude: the reconstruction's
+        # reliable points join the mesh input, with their own visibility.
+        sfm_xyz, sfm_offsets, sfm_ids, _ = reconstruction_visibility(reconstruction, lidar_from_model, 3, 2.0)
+        points = np.vstack([points, sfm_xyz])
+        offsets = np.concatenate([offsets, offsets[-1] + sfm_offsets[1:]])
+        ids = np.concatenate([ids, sfm_ids])
     normals, seen = oriented_normals(points, offsets, ids, centers, resolution)
     mesh, depth = poisson_mesh(points, normals, section, resolution)
     splat_mesh, distance = splats(points, mesh, section, resolution)

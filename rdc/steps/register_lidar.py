@@ -204,7 +204,7 @@ def plot_report(path: Path, report: dict, threshold: float) -> None:
     hist.set(xlabel="distance to the nearest cloud point (m, clipped)", ylabel="reconstruction points",
              title=f"scale {report['scale']:.5f}, median {report['residual_median_m'] * 1000:.1f} mm")
     hist.legend()
-    sc = top.scatter(aligned[:, 0], aligned[:, 1], c=clipped, s=2, cmap="viridis_r", vmin=0, vmax=2 * threshold)
+    sc = top.scatter(aligned[:, 0], aligned[:, 1], c=clipped, s=2, cmap="viridis", vmin=0, vmax=2 * threshold)
     top.set_aspect("equal", adjustable="datalim")
     top.set(xlabel="x (m)", ylabel="y (m)", title="reconstruction points by distance to the cloud (yellow: unscanned)")
     fig.colorbar(sc, ax=top, label="distance (m)")
