@@ -77,6 +77,32 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_eval(args) -> int:
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from rdc.eval.report import evaluate
+    from rdc.log import console_stream
+
+    predictions = {}
+    for spec in args.pred:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            raise UserError(f"--pred {spec!r}: expected NAME=PATH")
+        predictions[name] = Path(path)
+    bar = lambda frames: tqdm(frames, desc="eval", unit="frame", file=console_stream(), disable=None)  # noqa: E731
+    summary = evaluate(Path(args.dataset), predictions, Path(args.out), args.list and Path(args.list),
+                       args.fpv and Path(args.fpv), args.min_depth, args.max_depth, args.scale,
+                       args.interpolation, bar)
+    keys = ("MAE", "MRE", "SAE", "P_1.25", "abs_rel", "rmse", "a1")
+    print("algorithm  " + "  ".join(f"{k:>8}" for k in keys))
+    for name, values in summary.items():
+        print(f"{name:<10} " + "  ".join(f"{values[k]:8.4f}" for k in keys))
+    print(f"report: {Path(args.out) / 'summary.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rdc", description="Rigid Depth Constructor: depth and odometry ground truth for your scene.")
@@ -107,6 +133,21 @@ def build_parser() -> argparse.ArgumentParser:
     config.add_argument("--defaults", action="store_true", help="print the full commented default YAML")
     config.add_argument("--check", metavar="FILE", help="validate FILE and report the first error")
     config.set_defaults(func=_cmd_config)
+
+    ev = sub.add_parser("eval", help="score predicted depth maps against a dataset's ground truth")
+    _add_common(ev)
+    ev.add_argument("--dataset", required=True, help="folder of <sequence>/<frame>.npy ground truth")
+    ev.add_argument("--pred", action="append", required=True, metavar="NAME=PATH",
+                    help="predictions: a folder mirroring the dataset (.npy or 16-bit .png) or an .npz")
+    ev.add_argument("--list", help="frames to evaluate (test_files.txt)")
+    ev.add_argument("--fpv", help="flight-path vector per frame (fpv.txt: frame x y)")
+    ev.add_argument("--min-depth", type=float, default=0.01)
+    ev.add_argument("--max-depth", type=float, default=250.0)
+    ev.add_argument("--scale", choices=("none", "median", "odometry"), default="none")
+    ev.add_argument("--interpolation", choices=("nearest", "linear"), default="nearest",
+                    help="resizing of predictions of another resolution")
+    ev.add_argument("--out", default="report", help="report folder")
+    ev.set_defaults(func=_cmd_eval)
 
     synth = sub.add_parser("synth", help="generate a synthetic scene with exact ground truth")
     _add_common(synth)

@@ -1,0 +1,139 @@
+"""Evaluation metrics against plain numpy formulas written here, and the report on real files."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rdc.errors import UserError
+from rdc.eval.metrics import Accumulator
+from rdc.eval.report import evaluate
+
+
+def _random_frames(seed=0, frames=4, shape=(30, 40)):
+    rng = np.random.default_rng(seed)
+    gts, ests = [], []
+    for _ in range(frames):
+        gt = rng.uniform(1, 80, shape)
+        gt[rng.uniform(size=shape) < 0.2] = np.inf
+        gts.append(gt)
+        ests.append(gt * np.exp(rng.normal(0, 0.2, shape)))
+    return gts, ests
+
+
+def test_pooled_and_per_image_metrics_equal_plain_formulas():
+    gts, ests = _random_frames()
+    acc = Accumulator(min_depth=1e-2, max_depth=250)
+    for gt, est in zip(gts, ests):
+        acc.add(gt, est)
+    summary = acc.summary()
+    g = np.concatenate([gt[np.isfinite(gt)] for gt in gts])
+    e = np.concatenate([est[np.isfinite(gt)] for gt, est in zip(gts, ests)])
+    e = np.clip(e, 1e-2, 250)
+    assert summary["MAE"] == pytest.approx(np.mean(np.abs(e - g)))
+    assert summary["MRE"] == pytest.approx(np.mean(np.abs(e - g) / g))
+    assert summary["MLE"] == pytest.approx(np.mean(np.abs(np.log(e) - np.log(g))))
+    assert summary["SAE"] == pytest.approx(np.sqrt(np.mean((e - g) ** 2)))
+    assert summary["SLE"] == pytest.approx(np.sqrt(np.mean((np.log(e) - np.log(g)) ** 2)))
+    for key, delta in (("P_1.25", 1.25), ("P_1.25^2", 1.5625), ("P_1.25^3", 1.953125)):
+        assert summary[key] == pytest.approx(np.mean(np.abs(np.log(e / g)) <= np.log(delta)))
+    abs_rel, rmse, silog, a1 = [], [], [], []
+    for gt, est in zip(gts, ests):
+        m = np.isfinite(gt)
+        gg, ee = gt[m], np.clip(est[m], 1e-2, 250)
+        abs_rel.append(np.mean(np.abs(gg - ee) / gg))
+        rmse.append(np.sqrt(np.mean((gg - ee) ** 2)))
+        d = np.log(ee) - np.log(gg)
+        silog.append(np.sqrt(np.mean(d ** 2) - np.mean(d) ** 2) * 100)
+        a1.append(np.mean(np.maximum(gg / ee, ee / gg) < 1.25))
+    assert summary["abs_rel"] == pytest.approx(np.mean(abs_rel))
+    assert summary["rmse"] == pytest.approx(np.mean(rmse))
+    assert summary["silog"] == pytest.approx(np.mean(silog))
+    assert summary["a1"] == pytest.approx(np.mean(a1))
+
+
+def test_perfect_prediction_and_a_hand_computed_case():
+    gt = np.array([[1.0, 2.0], [4.0, np.inf]])
+    acc = Accumulator()
+    acc.add(gt, gt.copy())
+    s = acc.summary()
+    assert s["MAE"] == 0 and s["SLE"] == 0 and s["P_1.25"] == 1 and s["a1"] == 1 and s["pixels"] == 3
+    acc = Accumulator()
+    acc.add(gt, np.array([[2.0, 2.0], [2.0, 5.0]]))  # errors 1, 0, 2 on gt 1, 2, 4
+    s = acc.summary()
+    assert s["MAE"] == pytest.approx(1.0)
+    assert s["MRE"] == pytest.approx((1 + 0 + 0.5) / 3)
+    assert s["SAE"] == pytest.approx(np.sqrt(5 / 3))
+    assert s["P_1.25"] == pytest.approx(1 / 3)
+
+
+def test_invalid_predictions_are_counted_and_left_out():
+    gt = np.full((2, 3), 10.0)
+    est = np.array([[10.0, np.nan, -1.0], [0.0, np.inf, 12.0]])
+    acc = Accumulator()
+    acc.add(gt, est)
+    s = acc.summary()
+    assert s["invalid_estimates"] == 4 and s["pixels"] == 2
+    assert s["MAE"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="shape"):
+        acc.add(gt, np.ones((3, 3)))
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    gts, _ = _random_frames(seed=1, frames=3)
+    root = tmp_path / "dataset"
+    (root / "seq").mkdir(parents=True)
+    for i, gt in enumerate(gts):
+        np.save(root / "seq" / f"{i:06d}.npy", gt.astype(np.float32))
+    return root, gts
+
+
+def test_report_on_folders_npz_and_kitti_png(dataset, tmp_path):
+    import cv2
+
+    root, gts = dataset
+    noisy, png = tmp_path / "noisy", tmp_path / "png"
+    (noisy / "seq").mkdir(parents=True)
+    (png / "seq").mkdir(parents=True)
+    arrays = {}
+    for i, gt in enumerate(gts):
+        est = np.where(np.isfinite(gt), gt, 10.0) * 1.05
+        np.save(noisy / "seq" / f"{i:06d}.npy", est.astype(np.float32))
+        cv2.imwrite(str(png / "seq" / f"{i:06d}.png"), np.round(est * 256).astype(np.uint16))
+        arrays[f"seq/{i:06d}"] = cv2.resize(est.astype(np.float32), (80, 60), interpolation=cv2.INTER_NEAREST)
+    np.savez(tmp_path / "big.npz", **arrays)
+    out = tmp_path / "report"
+    summary = evaluate(root, {"noisy": noisy, "png": png, "big": tmp_path / "big.npz"}, out)
+    assert summary["noisy"]["MRE"] == pytest.approx(0.05, rel=1e-5)
+    assert summary["png"]["MRE"] == pytest.approx(0.05, abs=1e-3)
+    assert summary["big"]["MRE"] == pytest.approx(0.05, rel=1e-5)  # resized back to the GT's size
+    text = (out / "summary.md").read_text()
+    assert "| noisy |" in text and "**" in text
+    for name in ("log_ratio.png", "error_vs_gt_depth.png", "error_map.png", "samples.png", "log_ratio.csv"):
+        assert (out / name).stat().st_size > 0
+    median = evaluate(root, {"noisy": noisy}, tmp_path / "median", scale="median")
+    assert median["noisy"]["MRE"] < 1e-6
+
+
+def test_missing_predictions_are_named(dataset, tmp_path):
+    root, _ = dataset
+    (tmp_path / "partial" / "seq").mkdir(parents=True)
+    np.save(tmp_path / "partial" / "seq" / "000000.npy", np.ones((30, 40), np.float32))
+    with pytest.raises(UserError, match="2 of 3 frames missing, first: seq/000001"):
+        evaluate(root, {"partial": tmp_path / "partial"}, tmp_path / "out")
+
+
+def test_cli_eval(dataset, tmp_path):
+    root, gts = dataset
+    pred = tmp_path / "pred"
+    (pred / "seq").mkdir(parents=True)
+    for i, gt in enumerate(gts):
+        np.save(pred / "seq" / f"{i:06d}.npy", np.full(gt.shape, 20.0, np.float32))
+    result = subprocess.run([sys.executable, "-m", "rdc.cli", "eval", "--dataset", str(root), "--pred",
+                             f"constant={pred}", "--out", str(tmp_path / "r")], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "constant" in result.stdout
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["constant"]["frames"] == 3
