@@ -40,8 +40,7 @@ def test_every_video_frame_localized_with_mm_accuracy(synth_small, synth_small_l
               f"{errors['median_center_error_m'] * 1000:.1f} mm, rotation {errors['median_rotation_error_deg']:.3f} deg")
     assert localized >= 0.98 * frames
     assert errors["median_center_error_m"] < 0.01
-    # The issue asks < 0.1 deg; the pitch/principal-point coupling of these trajectories leaves ~0.14.
-    assert errors["median_rotation_error_deg"] < 0.2
+    assert errors["median_rotation_error_deg"] < 0.1
     report = json.loads((ws / "georegistered" / "report.json").read_text())
     assert report["georegistered"] and report["inliers"] >= 0.9 * report["images_with_gps"]
     assert 0.3 < report["residual_median_m"] < 3.0  # metre-level GPS noise, really used
@@ -144,3 +143,45 @@ def test_herz_jesus_real_photos_all_registered_within_2cm(shared_data, tmp_path,
               f"{errors['median_center_error_m'] * 100:.2f} cm, rotation {errors['median_rotation_error_deg']:.3f} deg")
     assert len(estimated) == 8
     assert errors["median_center_error_m"] < 0.02
+
+
+def test_a_video_that_never_registers_is_named_and_the_rest_continues(synth_small_localized, tmp_path, caplog):
+    ws = Path(synth_small_localized["workspace"])
+    copy = tmp_path / "workspace"
+    copy.mkdir()
+    for item in ("sfm", "georegistered", "pictures", "videos", "sampling", "lidar", ".rdc"):
+        shutil.copytree(ws / item, copy / item, symlinks=True)
+    shutil.copy(ws / "centroid.txt", copy / "centroid.txt")
+    import cv2
+
+    noise_dir = copy / "videos" / "noise"
+    (noise_dir / "frames").mkdir(parents=True)
+    table = pd.read_csv(ws / "videos" / "flight_orbit" / "metadata.csv").iloc[:12].copy()
+    rng = np.random.default_rng(0)
+    for i in range(12):
+        cv2.imwrite(str(noise_dir / "frames" / f"{i:06d}.jpg"), rng.integers(0, 255, (480, 640, 3), np.uint8))
+    table["sequence"] = "noise"
+    table["image"] = [f"videos/noise/frames/{i:06d}.jpg" for i in range(12)]
+    table[["x", "y", "z"]] = np.nan
+    table["location_valid"] = False
+    table.to_csv(noise_dir / "metadata.csv", index=False)
+    config = dict(synth_small_localized, workspace=str(copy))
+    with caplog.at_level("WARNING", logger="rdc"):
+        Pipeline(config).run(only="localize_videos")
+    assert "noise: no frame could be registered" in caplog.text
+    assert len((copy / "localized" / "noise" / "failed.txt").read_text().split()) == 12
+    orbit = pd.read_csv(copy / "localized" / "flight_orbit" / "localization.csv")
+    assert (orbit.source != "failed").sum() >= 58
+
+
+def test_too_few_frames_is_a_clear_error(synth_small, tmp_path):
+    from rdc.config import load_config
+    from rdc.errors import UserError
+
+    root = tmp_path / "scene"
+    (root / "input").mkdir(parents=True)
+    for sub in ("Lidar", "Videos"):
+        shutil.copytree(synth_small / "input" / sub, root / "input" / sub)
+    (root / "scene.yaml").write_text("input: input\nsample_frames:\n  total_frames: 2\n")
+    with pytest.raises(UserError, match="only 2 frames were sampled"):
+        Pipeline(load_config(root / "scene.yaml")).run(until="sfm")

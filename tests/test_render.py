@@ -31,7 +31,8 @@ def test_ground_truth_from_exact_inputs(synth_small, exact_renderer, sequence, c
         true_depth = np.load(seq / f"{names[index]}.npy")
         occlusion = exact_renderer.occlusion(camera, poses[index])
         hit = occlusion > 0
-        assert np.abs(occlusion[hit] - true_depth[hit]).max() < 1e-3  # float32 ray casting
+        # open3d intersects in float32: grazing rays are off by up to ~1e-4 of the depth
+        assert (np.abs(occlusion[hit] - true_depth[hit]) / true_depth[hit]).max() < 5e-4
         depth = exact_renderer.ground_truth(camera, poses[index], occlusion)
         for key, value in compare_depth(depth, true_depth).items():
             totals[key] += value

@@ -102,3 +102,9 @@ def read_table(path: Path) -> pd.DataFrame:
     table["camera_params"] = table["camera_params"].fillna("")
     table["camera_model"] = table["camera_model"].fillna("")
     return table
+
+
+def read_tables(workspace: Path, folders=("pictures", "videos")) -> pd.DataFrame:
+    """Every `<folder>/<sequence>/metadata.csv` of the workspace in one table (empty if none)."""
+    tables = [read_table(p) for folder in folders for p in sorted((Path(workspace) / folder).glob("*/metadata.csv"))]
+    return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=COLUMNS)

@@ -18,7 +18,7 @@ import pycolmap
 
 from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import write_model
-from rdc.io.metadata import read_table
+from rdc.io.metadata import read_tables
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.georegister")
@@ -49,8 +49,7 @@ def align(reconstruction, names, locations, section) -> Sim3 | None:
 def run(ctx: Context) -> None:
     section = ctx.section
     reconstruction = pycolmap.Reconstruction(str(ctx.read("sfm") / "model"))
-    metadata = pd.concat([read_table(p) for folder in ("pictures", "videos")
-                          for p in sorted(ctx.read(folder).glob("*/metadata.csv"))], ignore_index=True)
+    metadata = read_tables(ctx.workspace.root)
     names, locations = gps_of_registered(reconstruction, metadata)
     report = {"georegistered": False, "images_with_gps": len(names)}
     sim = None

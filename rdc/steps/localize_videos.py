@@ -152,7 +152,10 @@ def register_lowfps(database_path: Path, reconstruction: pycolmap.Reconstruction
     for _ in range(3):  # frames far from the model may register once their neighbours have
         still = []
         for name in pending:
-            image_id = reconstruction.find_image_with_name(name).image_id
+            image = reconstruction.find_image_with_name(name)
+            if image is None:  # no verified match at all: the database cache leaves it out
+                continue
+            image_id = image.image_id
             if mapper.register_next_image(options, image_id):
                 mapper.triangulate_image(triangulation, image_id)
                 registered.add(name)

@@ -24,15 +24,10 @@ from sklearn.cluster import KMeans
 
 from rdc.errors import UserError
 from rdc.geometry.poses import rotation_from_wxyz
-from rdc.io.metadata import read_table
+from rdc.io.metadata import read_tables
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.sample_frames")
-
-
-def load_tables(root: Path) -> pd.DataFrame:
-    tables = [read_table(p) for p in sorted(root.glob("*/metadata.csv"))]
-    return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
 
 
 def features_6d(table: pd.DataFrame, orientation_weight: float) -> np.ndarray:
@@ -117,7 +112,8 @@ def pools(videos: pd.DataFrame) -> dict[str, np.ndarray]:
 
 def run(ctx: Context) -> None:
     section = ctx.section
-    photos, videos = load_tables(ctx.read("pictures")), load_tables(ctx.read("videos"))
+    photos = read_tables(ctx.workspace.root, ("pictures",))
+    videos = read_tables(ctx.workspace.root, ("videos",))
     if len(photos) + len(videos) == 0:
         raise UserError("no photo and no video frame to sample: fill Pictures/ or Videos/")
     budget = section["total_frames"] - len(photos)

@@ -17,16 +17,10 @@ from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
 from rdc.io.colmap import CPU, extract_camera_group, extraction_options, match_pairs, write_model
-from rdc.io.metadata import read_table
+from rdc.io.metadata import read_tables
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.sfm")
-
-
-def load_metadata(workspace: Path) -> pd.DataFrame:
-    tables = [read_table(p) for folder in ("pictures", "videos")
-              for p in sorted((workspace / folder).glob("*/metadata.csv"))]
-    return pd.concat(tables, ignore_index=True)
 
 
 def camera_for(rows: pd.DataFrame, default_model: str) -> dict:
@@ -111,7 +105,7 @@ def run(ctx: Context) -> None:
     section = ctx.section
     ws = ctx.workspace.root
     sampled = pd.read_csv(ctx.read("sampling") / "sampled.csv", dtype={"name": str, "sequence": str})
-    metadata = load_metadata(ws)
+    metadata = read_tables(ws)
     frames = metadata.merge(sampled[["image"]], on="image")
     if len(frames) < 3:
         raise UserError(f"only {len(frames)} frames were sampled: the reconstruction needs at least 3")

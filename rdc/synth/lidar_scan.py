@@ -19,7 +19,6 @@ def scan(renderer: Renderer, n_points: int, noise_m: float, rng: np.random.Gener
          stations=((-9.0, -9.5, 1.8), (9.5, -9.0, 1.8), (9.0, 9.5, 1.8), (-9.5, 8.5, 1.8), (0.5, -2.5, 1.5)),
          aerial_share: float = 0.35, max_range_m: float = 40.0):
     """(N, 3) scene-frame points with Gaussian noise of `noise_m` per axis, and their (N, 3) colours."""
-    points, colours = [], []
     n_aerial = int(n_points * aerial_share)
     per_station = (n_points - n_aerial) // len(stations)
     origins_list, directions_list = [], []

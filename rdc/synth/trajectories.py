@@ -53,7 +53,7 @@ def pass_video(n_frames: int) -> np.ndarray:
     """A low pass across the scene, looking ahead and down, along a smooth S curve."""
     t = np.linspace(0, 1, n_frames)
     x = -10.0 + 19.0 * t
-    y = -6.0 + 12.0 * t + 2.0 * np.sin(2 * np.pi * t)
+    y = -6.0 + 10.0 * t + 2.0 * np.sin(2 * np.pi * t)  # keeps 2 m from the buildings
     z = 4.0 + 0.5 * np.sin(np.pi * t)
     centers = np.stack([x, y, z], 1)
     ahead = np.gradient(centers, axis=0)
