@@ -20,12 +20,6 @@ REL_ERROR_MAX = 2.0
 REL_ERROR_BINS = 400
 
 
-@dataclass
-class FrameCheck:
-    pixels: int = 0
-    invalid_estimates: int = 0  # NaN, inf, zero or negative predictions where the GT is valid
-
-
 def valid_pairs(gt_m: np.ndarray, est_m: np.ndarray, min_depth: float, max_depth: float):
     """(mask, gt, clipped est, count of invalid estimates) for one frame."""
     if gt_m.shape != est_m.shape:

@@ -46,14 +46,6 @@ def match_pairs(database: Path, pairs: list[tuple[str, str]], pairs_file: Path) 
     pycolmap.match_image_pairs(database, pairing_options=options, device=CPU)
 
 
-def image_ids(database: Path) -> dict[str, int]:
-    db = pycolmap.Database.open(str(database))
-    try:
-        return {image.name: image.image_id for image in db.read_all_images()}
-    finally:
-        db.close()
-
-
 def cam_from_world(image: pycolmap.Image) -> np.ndarray:
     return np.asarray(image.cam_from_world().matrix())
 
@@ -61,11 +53,6 @@ def cam_from_world(image: pycolmap.Image) -> np.ndarray:
 def model_poses(reconstruction: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
     """{image name: 3x4 cam_from_world} of the registered images."""
     return {reconstruction.image(i).name: cam_from_world(reconstruction.image(i))
-            for i in reconstruction.reg_image_ids()}
-
-
-def model_cameras(reconstruction: pycolmap.Reconstruction) -> dict[str, CameraModel]:
-    return {reconstruction.image(i).name: CameraModel.from_pycolmap(reconstruction.image(i).camera)
             for i in reconstruction.reg_image_ids()}
 
 

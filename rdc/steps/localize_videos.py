@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 import pycolmap
 
+from rdc.errors import UserError
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.refine import refine_camera, refine_pose
 from rdc.io.colmap import CPU, cam_from_world, extract_camera_group, extraction_options, match_pairs
@@ -313,8 +314,8 @@ def _frame_source(ws: Path, table: pd.DataFrame):
 def _ensure_frames(ws: Path, rows: pd.DataFrame, video: str) -> None:
     missing = [r for r in rows.itertuples() if not (ws / r.image).is_file()]
     if missing:
-        raise FileNotFoundError(f"{video}: {len(missing)} low-fps frames missing from the workspace; "
-                                "rerun prepare_videos")
+        raise UserError(f"{video}: {len(missing)} low-fps frames missing from the workspace (first: "
+                        f"{missing[0].image}); rerun: rdc run --only prepare_videos")
 
 
 def run(ctx: Context) -> None:

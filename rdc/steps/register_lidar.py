@@ -149,7 +149,11 @@ def global_registration(source_xyz: np.ndarray, target_xyz: np.ndarray, section:
             reg.TransformationEstimationPointToPoint(True), 3,
             [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
             reg.RANSACConvergenceCriteria(section["global_ransac_iterations"], 0.999))
+        if not np.isfinite(ransac.transformation).all() or np.linalg.det(ransac.transformation[:3, :3]) <= 1e-9:
+            continue  # RANSAC can return a degenerate (zero-scale) estimate
         refined = _icp(source, target, 1.5 * voxel, ransac.transformation, True, 50)
+        if np.linalg.det(np.asarray(refined.transformation)[:3, :3]) <= 1e-9:
+            continue
         score = refined.fitness - refined.inlier_rmse / voxel
         log.info(f"global search: scale x{factor:g}: fitness {refined.fitness:.3f}, rmse {refined.inlier_rmse:.3g}")
         if score > best_score:
