@@ -137,3 +137,28 @@ def test_cli_eval(dataset, tmp_path):
     assert result.returncode == 0, result.stderr
     assert "constant" in result.stdout
     assert json.loads((tmp_path / "r" / "summary.json").read_text())["constant"]["frames"] == 3
+
+
+def test_fpv_wise_error_plot_and_its_distances(dataset, tmp_path):
+    root, gts = dataset
+    pred = tmp_path / "pred"
+    (pred / "seq").mkdir(parents=True)
+    rows, cols = np.mgrid[0:30, 0:40]
+    for i, gt in enumerate(gts):
+        # error grows with the distance to the point (20, 15): the FPV curve must rise
+        distance = np.hypot(cols + 0.5 - 20, rows + 0.5 - 15)
+        np.save(pred / "seq" / f"{i:06d}.npy", (np.where(np.isfinite(gt), gt, 10) * (1 + distance / 100)).astype(np.float32))
+    fpv = tmp_path / "fpv.txt"
+    fpv.write_text("".join(f"seq/{i:06d} 20 15\n" for i in range(len(gts))))
+    from rdc.eval.metrics import Accumulator, histogram_quantiles
+    from rdc.eval.report import Prediction, read_fpv
+
+    evaluate(root, {"pred": pred}, tmp_path / "report", fpv_file=fpv)
+    assert (tmp_path / "report" / "error_vs_fpv.png").stat().st_size > 0
+    acc = Accumulator(fpv_max_px=40, fpv_bins=8)
+    for i, gt in enumerate(gts):
+        acc.add(gt, Prediction("p", pred).load(f"seq/{i:06d}", gt.shape), read_fpv(fpv)[f"seq/{i:06d}"])
+    medians = histogram_quantiles(acc.rel_by_fpv)[:, 1]
+    filled = medians[np.isfinite(medians)]
+    assert len(filled) >= 4 and np.all(np.diff(filled) > 0)
+    assert filled[0] < 0.05 < filled[-1]
