@@ -158,6 +158,9 @@ SCHEMA: dict[str, Any] = {
         "boundary_relative_depth": _opt(0.02, float, "a jump: depth range over the neighbourhood above "
                                         "this fraction of the depth", min=0.0),
     },
+    "export": {
+        "kitti_png": _opt(False, bool, "also write KITTI depth PNGs (uint16, depth * 256, 0 invalid)"),
+    },
     "filter_trajectories": {
         "filter_time": _opt(1.0, float, "Savitzky-Golay window length in seconds", min=0.0),
         "polynomial_order": _opt(2, int, "Savitzky-Golay polynomial order", min=0, max=5),

@@ -1,0 +1,120 @@
+"""export: the dataset, per video and per photo group, under the config's `output` folder.
+
+`<output>/<sequence>/`: poses.txt (KITTI odometry layout: 12 numbers per line, the pose of each frame
+in the first frame's camera, metres; NaN rows for frames without a pose), intrinsics.txt (3x3 K),
+camera.yaml (COLMAP model and params), `<frame>.jpg` and `<frame>.npy` (float32 depth, inf invalid),
+optional `<frame>.png` (KITTI: uint16 depth * 256, 0 invalid), metadata.csv, interpolated.txt,
+not_registered.txt.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pycolmap
+
+from rdc.geometry.camera import CameraModel
+from rdc.geometry.sim3 import Sim3
+from rdc.io.cameras import write_camera_yaml
+from rdc.io.colmap import model_poses
+from rdc.io.metadata import read_table
+from rdc.io.poses import write_poses_txt
+from rdc.step import Context, Step
+from rdc.workspace import remove_path
+
+log = logging.getLogger("rdc.export")
+
+
+def relative_to_first(poses: list[np.ndarray | None]) -> np.ndarray:
+    """(N, 3, 4) first_from_cam of every frame (KITTI's poses), NaN where a frame has no pose."""
+    first = next(p for p in poses if p is not None)
+    first_4 = np.vstack([first, [0, 0, 0, 1]])
+    out = np.full((len(poses), 3, 4), np.nan)
+    for i, pose in enumerate(poses):
+        if pose is not None:
+            world_from_cam = np.linalg.inv(np.vstack([pose, [0, 0, 0, 1]]))
+            out[i] = (first_4 @ world_from_cam)[:3]
+    return out
+
+
+def kitti_png(depth_m: np.ndarray) -> np.ndarray:
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    return np.where(valid, np.clip(np.round(depth_m * 256), 1, 65535), 0).astype(np.uint16)
+
+
+def export_sequence(target: Path, names: list[str], images: list[Path], poses: list, camera: CameraModel,
+                    depth_dir: Path, table: pd.DataFrame | None, status: np.ndarray | None, section: dict) -> int:
+    target.mkdir(parents=True)
+    write_poses_txt(target / "poses.txt", relative_to_first(poses))
+    np.savetxt(target / "intrinsics.txt", camera.calibration_matrix(), fmt="%.9g")
+    write_camera_yaml(target / "camera.yaml", camera)
+    written = 0
+    for name, image in zip(names, images):
+        depth_path = depth_dir / f"{name}.npy"
+        if not depth_path.is_file():
+            continue
+        shutil.copy(image, target / f"{name}{image.suffix.lower()}")
+        shutil.copy(depth_path, target / f"{name}.npy")
+        if section["kitti_png"]:
+            cv2.imwrite(str(target / f"{name}.png"), kitti_png(np.load(depth_path)))
+        written += 1
+    if table is not None:
+        table.to_csv(target / "metadata.csv", index=False)
+    status = np.asarray(status if status is not None else ["registered"] * len(names))
+    names_array = np.asarray(names)
+    (target / "interpolated.txt").write_text("".join(f"{n}\n" for n in names_array[status == "interpolated"]))
+    (target / "not_registered.txt").write_text("".join(f"{n}\n" for n in names_array[status == "not_registered"]))
+    return written
+
+
+def run(ctx: Context) -> None:
+    lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
+    out = ctx.output("export", directory=True)
+    output = Path(ctx.config["output"])
+    output.mkdir(parents=True, exist_ok=True)
+    ws = ctx.workspace.root
+    exported = {}
+    for video_dir in sorted(p for p in ctx.read("trajectories").iterdir() if (p / "model").is_dir()):
+        video = video_dir.name
+        table = read_table(ctx.read("videos") / video / "metadata.csv").sort_values("frame")
+        frames = pd.read_csv(video_dir / "poses.csv", dtype={"name": str})
+        reconstruction = pycolmap.Reconstruction(str(video_dir / "model"))
+        camera = CameraModel.from_pycolmap(next(iter(reconstruction.cameras.values())))
+        raw = model_poses(reconstruction)
+        poses = [lidar_from_model.transform_cam_from_world(raw[image]) if image in raw else None
+                 for image in table.image]
+        target = output / video
+        remove_path(target)
+        exported[video] = export_sequence(target, table.name.tolist(), [ws / i for i in table.image], poses,
+                                          camera, ctx.read("depth") / video, table, frames.status.to_numpy(),
+                                          ctx.section)
+    model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
+    photos = sorted((model.image(i).name for i in model.reg_image_ids() if model.image(i).name.startswith("pictures/")))
+    all_poses = model_poses(model)
+    for group in sorted({name.split("/")[1] for name in photos}):
+        names = [n for n in photos if n.split("/")[1] == group]
+        camera = CameraModel.from_pycolmap(model.find_image_with_name(names[0]).camera)
+        target = output / group
+        remove_path(target)
+        exported[group] = export_sequence(
+            target, [Path(n).stem for n in names], [ws / n for n in names],
+            [lidar_from_model.transform_cam_from_world(all_poses[n]) for n in names], camera,
+            ctx.read("depth") / group, None, None, ctx.section)
+    (out / "exported.txt").write_text("".join(f"{name} {count}\n" for name, count in exported.items()))
+    ctx.report["sequences"] = exported
+    log.info(f"exported to {output}: " + ", ".join(f"{k} ({v} frames)" for k, v in exported.items()))
+
+
+STEP = Step(
+    name="export",
+    doc="write the dataset: KITTI-style poses, intrinsics, images, depth maps, per sequence",
+    run=run,
+    config_keys=("export", "output"),
+    reads=("trajectories", "videos", "georegistered", "registration", "depth"),
+    writes=("export",),
+)
