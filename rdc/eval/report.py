@@ -17,6 +17,7 @@ import numpy as np
 from rdc.errors import UserError
 from rdc.eval.metrics import (DELTAS, LOG_RATIO_BINS, LOG_RATIO_RANGE, Accumulator, histogram_quantiles,
                               valid_pairs)
+from rdc.plotting import pyplot
 
 log = logging.getLogger("rdc.eval")
 LOWER_IS_BETTER = {"MAE", "MRE", "MLE", "SAE", "SLE", "abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "log10"}
@@ -131,10 +132,7 @@ def write_report(out: Path, summary: dict, accumulators: dict, dataset: Path, fr
 
 
 def plot_distributions(out: Path, accumulators: dict, with_fpv: bool) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     paths = []
     for key, label in (("rel_by_gt", "ground-truth depth (m)"), ("rel_by_est", "estimated depth (m)")):
@@ -202,10 +200,7 @@ def plot_distributions(out: Path, accumulators: dict, with_fpv: bool) -> list[Pa
 
 
 def plot_samples(out: Path, dataset: Path, frames: list[str], preds: dict, count: int = 3) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(count, len(frames))).astype(int)]
     columns = 2 + len(preds)

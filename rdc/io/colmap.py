@@ -71,3 +71,13 @@ def poses_only_model(camera: CameraModel, poses: dict[str, np.ndarray]) -> pycol
         image = pycolmap.Image(name=name, camera_id=1, image_id=image_id)
         reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(pose)[:3, :4]))
     return reconstruction
+
+
+def photo_groups(reconstruction: pycolmap.Reconstruction) -> dict[str, list[str]]:
+    """{group: sorted image names} of the registered photos (names `pictures/<group>/<file>`)."""
+    groups: dict[str, list[str]] = {}
+    for image_id in reconstruction.reg_image_ids():
+        name = reconstruction.image(image_id).name
+        if name.startswith("pictures/"):
+            groups.setdefault(name.split("/")[1], []).append(name)
+    return {group: sorted(names) for group, names in sorted(groups.items())}

@@ -21,7 +21,7 @@ import pycolmap
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.sim3 import Sim3
 from rdc.io.cameras import write_camera_yaml
-from rdc.io.colmap import model_poses
+from rdc.io.colmap import model_poses, photo_groups
 from rdc.io.metadata import read_table
 from rdc.io.poses import write_poses_txt
 from rdc.step import Context, Step
@@ -94,10 +94,8 @@ def run(ctx: Context) -> None:
                                           camera, ctx.read("depth") / video, table, frames.status.to_numpy(),
                                           ctx.section)
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
-    photos = sorted((model.image(i).name for i in model.reg_image_ids() if model.image(i).name.startswith("pictures/")))
     all_poses = model_poses(model)
-    for group in sorted({name.split("/")[1] for name in photos}):
-        names = [n for n in photos if n.split("/")[1] == group]
+    for group, names in photo_groups(model).items():
         camera = CameraModel.from_pycolmap(model.find_image_with_name(names[0]).camera)
         target = output / group
         remove_path(target)

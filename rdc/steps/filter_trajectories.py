@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from rdc.geometry.camera import CameraModel
 from rdc.io.colmap import model_poses, poses_only_model, write_model
 from rdc.io.metadata import read_table
+from rdc.plotting import pyplot
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.filter_trajectories")
@@ -118,10 +119,7 @@ def filter_video(times_s: np.ndarray, poses: list[np.ndarray | None], fps: float
 
 
 def plot_trajectory(path: Path, times_s, result, video: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     raw = result["raw_centers"]
     final = np.array([-p[:, :3].T @ p[:, 3] for p in result["poses"]])

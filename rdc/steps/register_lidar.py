@@ -28,6 +28,7 @@ from rdc.geometry.cloud_ops import point_to_plane_icp_with_scale, to_open3d
 from rdc.geometry.sim3 import Sim3
 from rdc.io.meshlab import read_mlp, write_mlp
 from rdc.io.pointcloud import read_point_cloud, write_ply
+from rdc.plotting import pyplot
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.register_lidar")
@@ -195,10 +196,7 @@ def uncovered_areas(aligned: np.ndarray, distances: np.ndarray, threshold: float
 
 
 def plot_report(path: Path, report: dict, threshold: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     distances, aligned = report["distances"], report["aligned"]
     fig, (hist, top) = plt.subplots(1, 2, figsize=(13, 6))

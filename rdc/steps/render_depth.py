@@ -23,7 +23,7 @@ import pycolmap
 
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.sim3 import Sim3
-from rdc.io.colmap import model_poses
+from rdc.io.colmap import model_poses, photo_groups
 from rdc.io.pointcloud import read_point_cloud
 from rdc.step import Context, Step
 
@@ -108,9 +108,7 @@ def sequences(ctx: Context, lidar_from_model: Sim3):
     for model_dir in sorted(p / "model" for p in ctx.read("trajectories").iterdir() if (p / "model").is_dir()):
         yield model_dir.parent.name, _frames(pycolmap.Reconstruction(str(model_dir)), lidar_from_model, None)
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
-    groups = sorted({model.image(i).name.split("/")[1] for i in model.reg_image_ids()
-                     if model.image(i).name.startswith("pictures/")})
-    for group in groups:
+    for group in photo_groups(model):
         yield group, _frames(model, lidar_from_model, f"pictures/{group}/")
 
 

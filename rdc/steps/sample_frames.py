@@ -25,6 +25,7 @@ from sklearn.cluster import KMeans
 from rdc.errors import UserError
 from rdc.geometry.poses import rotation_from_wxyz
 from rdc.io.metadata import read_tables
+from rdc.plotting import pyplot
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.sample_frames")
@@ -149,10 +150,7 @@ def run(ctx: Context) -> None:
 
 
 def plot_top_view(path: Path, photos: pd.DataFrame, videos: pd.DataFrame, chosen: pd.DataFrame) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(8, 8))
     for sequence, rows in videos.groupby("sequence") if len(videos) else []:

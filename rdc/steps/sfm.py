@@ -19,6 +19,7 @@ from rdc.errors import UserError
 from rdc.io.colmap import CPU, extract_camera_group, extraction_options, match_pairs, write_model
 from rdc.io.metadata import read_tables
 from rdc.step import Context, Step
+from rdc.workspace import remove_path
 
 log = logging.getLogger("rdc.sfm")
 
@@ -137,7 +138,7 @@ def run(ctx: Context) -> None:
         options.print_summary = False
         pycolmap.bundle_adjustment(best, options)
     write_model(best, out / "model")
-    _remove_tree(out / "models")
+    remove_path(out / "models")
     report = {"images": len(frames), "registered": registered, "matcher": matcher,
               "models": [s for _, s in sizes], "points3D": best.num_points3D(),
               "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
@@ -154,12 +155,6 @@ def _camera_id_of(database: Path, image_name: str) -> int:
         return int(db.read_image_with_name(image_name).camera_id)
     finally:
         db.close()
-
-
-def _remove_tree(path: Path) -> None:
-    import shutil
-
-    shutil.rmtree(path, ignore_errors=True)
 
 
 STEP = Step(
