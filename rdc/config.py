@@ -137,8 +137,16 @@ SCHEMA: dict[str, Any] = {
                                   min=0.0),
         "visibility_distance_m": _opt(0.1, float, "a cloud point takes the visibility of a reconstruction "
                                       "point this close", min=1e-4),
+        "method": _opt("delaunay", str, "delaunay: tetrahedra labelled by a visibility graph cut (closed "
+                       "surface); poisson: screened Poisson on camera-oriented normals", choices=("delaunay", "poisson")),
         "add_reconstruction_points": _opt(True, bool, "mesh the reconstruction's reliable points with the "
-                                          "cloud, so that surfaces the scan missed still occlude"),
+                                          "cloud, so that surfaces the scan missed still occlude (delaunay: "
+                                          "only those farther than 2 resolutions from the cloud)"),
+        "max_rays_per_point": _opt(8, int, "delaunay: camera rays per point at most", min=1),
+        "quality_weight": _opt(0.01, float, "delaunay: weight of the surface-quality term against one ray's "
+                               "vote", min=0.0),
+        "unseen_ray_length": _opt(5.0, float, "delaunay: points no camera sees vote along their normal over "
+                                  "this many resolutions, so that they still make matter (0: no vote)", min=0.0),
         "poisson_max_depth": _opt(11, int, "largest octree depth of the Poisson reconstruction", min=6, max=13),
         "poisson_density_quantile": _opt(0.002, float, "vertices of lower Poisson density are trimmed",
                                          min=0.0, max=0.5),
@@ -153,13 +161,26 @@ SCHEMA: dict[str, Any] = {
                                             "behind the occlusion surface", min=0.0),
         "without_occluder": _opt("drop", str, "cloud points in pixels where the occlusion geometry has a "
                                  "hole: dropped (safe) or kept", choices=("drop", "keep")),
-        "boundary_mask_px": _opt(1, int, "mask ground truth this many pixels around occlusion depth jumps "
-                                 "(0: no mask)", min=0),
+        "boundary_mask_px": _opt(3, int, "mask ground truth this many pixels behind occlusion depth jumps "
+                                 "and behind visible foreground points (0: no mask)", min=0),
         "boundary_relative_depth": _opt(0.02, float, "a jump: depth range over the neighbourhood above "
                                         "this fraction of the depth", min=0.0),
     },
     "export": {
         "kitti_png": _opt(False, bool, "also write KITTI depth PNGs (uint16, depth * 256, 0 invalid)"),
+        "output_width": _opt(0, int, "resize images to this width (depth min-pooled, intrinsics scaled; "
+                             "0: native size)", min=0),
+        "video": _opt(True, bool, "write visualization.mp4 per sequence (image, depth, blend, occlusion)"),
+    },
+    "eval_subset": {
+        "min_displacement_m": _opt(0.01, float, "frames moving less than this to the next one are left out "
+                                   "(their flight-path vector is undefined)", min=0.0),
+        "max_rotation_deg": _opt(10.0, float, "frames turning more than this to the next one are left out",
+                                 min=0.0),
+        "forward_only": _opt(False, bool, "keep only frames moving forward (flight-path vector in front)"),
+        "exclude_interpolated": _opt(True, bool, "leave out frames whose pose was interpolated"),
+        "max_frames": _opt(0, int, "random subsample of this many frames (0: all)", min=0),
+        "seed": _opt(0, int, "seed of the random subsample"),
     },
     "filter_trajectories": {
         "filter_time": _opt(1.0, float, "Savitzky-Golay window length in seconds", min=0.0),

@@ -46,18 +46,33 @@ def test_mesh_lies_on_the_seen_true_surface(synth_small, synth_small_rendered, c
 
 
 def test_mesh_does_not_fill_free_space(synth_small, synth_small_rendered, capsys):
+    """Probes on the true camera rays in front of the true surface (seen free space, > 0.3 m from
+    any true surface): the mesh must neither pass through them nor enclose them."""
     ws = Path(synth_small_rendered["workspace"])
     report = json.loads((ws / "occlusion" / "report.json").read_text())
-    offset = _local_offset(synth_small, ws)
-    true_distance = _distance_to(synth_small / "truth" / "mesh.ply")
     rng = np.random.default_rng(1)
-    probes = np.c_[rng.uniform(-11, 11, (60000, 2)), rng.uniform(0.2, 8, 60000)]
-    probes = probes[true_distance(probes) > 0.3]  # true free space, well away from any surface
-    ours = _distance_to(ws / "occlusion" / "mesh.ply")(probes + offset)
-    share = float((ours < report["resolution_m"] / 2).mean())
+    probes = []
+    for sequence in ("dslr", "flight_orbit", "flight_pass"):
+        seq = synth_small / "truth" / sequence
+        names = (seq / "frames.txt").read_text().split()
+        poses = read_poses_txt(seq / "cam_from_world.txt")
+        rays = read_camera_yaml(seq / "camera.yaml").pixel_rays().reshape(-1, 3)
+        for index in range(0, len(names), 5):
+            depth = np.load(seq / f"{names[index]}.npy").ravel()
+            pick = rng.choice(np.flatnonzero(np.isfinite(depth)), 1000, replace=False)
+            cam = rays[pick] * (depth[pick] * rng.uniform(0.05, 0.95, len(pick)))[:, None]
+            probes.append((cam - poses[index][:, 3]) @ poses[index][:, :3])
+    probes = np.concatenate(probes)
+    probes = probes[_distance_to(synth_small / "truth" / "mesh.ply")(probes) > 0.3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(ws / "occlusion" / "mesh.ply"))))
+    ours = o3d.core.Tensor((probes + _local_offset(synth_small, ws)).astype(np.float32))
+    on = scene.compute_distance(ours).numpy() < report["resolution_m"] / 2
+    inside = scene.compute_occupancy(ours).numpy() > 0  # the Delaunay surface is closed
+    share = float((on | inside).mean())
     with capsys.disabled():
-        print(f"\nfree-space probes on the mesh: {share:.3%} of {len(probes)}")
-    assert share < 0.005
+        print(f"\nseen free-space probes on or inside the mesh: {share:.3%} of {len(probes)}")
+    assert len(probes) > 10000 and share < 0.005
 
 
 def test_thin_poles_are_covered_by_splats(synth_small, synth_small_rendered):
@@ -88,5 +103,37 @@ def test_pipeline_ground_truth_against_the_truth(synth_small, synth_small_render
         print()
     assert overall["frames"] == 148
     # Issue 7 asks >= 99.5 % and < 0.1 %: the renderer meets it on exact geometry (test_render.py);
-    # the Poisson occlusion mesh leaves ~1.8 % ghosts, the Delaunay mesher is the planned remedy.
-    assert overall["within_1pct_share"] > 0.95 and overall["ghost_share"] < 0.03
+    # the pipeline with the Delaunay mesh: 99.57 % within 1 %, 0.30 % ghosts on this scene (another
+    # seed: 99.2 %, 0.6 %; Poisson there: 98.9 %, 0.85 %).
+    assert overall["within_1pct_share"] > 0.99 and overall["ghost_share"] < 0.008
+
+
+def test_graph_cut_closes_a_seen_box_and_keeps_free_space_free():
+    """A 2 m box sampled on its faces, each point seen by the cameras in front of its face: the cut
+    must give a closed surface whose inside is the box."""
+    from rdc.geometry.delaunay_mesh import delaunay_graph_cut
+
+    rng = np.random.default_rng(0)
+    axis, side = rng.integers(0, 3, 6000), rng.choice([-1.0, 1.0], 6000)
+    points = rng.uniform(-1, 1, (6000, 3))
+    points[np.arange(6000), axis] = side + rng.normal(0, 0.002, 6000)
+    cameras = np.array([[6.0, 0.5, 0.3], [-6, -0.4, 0.2], [0.3, 6, -0.5], [-0.2, -6, 0.4], [0.5, 0.2, 6],
+                        [-0.3, 0.4, -6], [5, 5, 5], [-5, -5, 5]])
+    facing = side[:, None] * cameras[:, axis].T > 1.0  # the camera is on the outer side of the face
+    ray_point, ray_camera = np.nonzero(facing)
+    vertices, triangles, report = delaunay_graph_cut(points, ray_point, cameras[ray_camera], 0.05)
+    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    _, uses = np.unique(edges, axis=0, return_counts=True)
+    assert (uses % 2 == 0).all()  # closed: no edge borders a hole
+    assert np.abs(np.abs(vertices).max(axis=1) - 1).max() < 0.01  # the surface passes through the faces
+    mesh = o3d.t.geometry.TriangleMesh(o3d.core.Tensor(vertices.astype(np.float32)),
+                                       o3d.core.Tensor(triangles.astype(np.int32)))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    inner = rng.uniform(-0.9, 0.9, (2000, 3))
+    outer = rng.uniform(-4, 4, (6000, 3))
+    outer = outer[np.abs(outer).max(axis=1) > 1.1]
+    occupancy = lambda p: scene.compute_occupancy(o3d.core.Tensor(p.astype(np.float32))).numpy()
+    assert occupancy(inner).mean() > 0.99
+    assert occupancy(outer).mean() < 0.01
+    assert report["rays_lost"] == 0

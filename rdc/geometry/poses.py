@@ -52,3 +52,29 @@ def rotation_angle_deg(rotation_a: np.ndarray, rotation_b: np.ndarray) -> float:
     """Angle of the rotation between two orientations, in degrees."""
     cos = (np.trace(rotation_a.T @ rotation_b) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def motion_in_camera(first_from_cam: np.ndarray, step: int = 1):
+    """For each frame i: the displacement to frame i + step in frame i's camera axes (metres), and the
+    rotation angle between them (degrees); NaN where either pose is missing or i + step is past the end."""
+    count = len(first_from_cam)
+    displacement = np.full((count, 3), np.nan)
+    angle_deg = np.full(count, np.nan)
+    if count > step:
+        rotation, center = first_from_cam[:, :, :3], first_from_cam[:, :, 3]
+        delta = center[step:] - center[:-step]
+        displacement[:-step] = np.einsum("nji,nj->ni", rotation[:-step], delta)  # R_i^T (c_j - c_i)
+        relative = np.einsum("nji,njk->nik", rotation[:-step], rotation[step:])
+        cosine = (np.trace(relative, axis1=1, axis2=2) - 1) / 2
+        angle_deg[:-step] = np.degrees(np.arccos(np.clip(cosine, -1, 1)))
+    return displacement, angle_deg
+
+
+def flight_path_vectors(displacement_cam: np.ndarray, calibration: np.ndarray) -> np.ndarray:
+    """The image point the camera moves towards (the focus of expansion), in pixels; NaN when the
+    camera does not move forward."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        projected = displacement_cam @ calibration.T
+        pixels = projected[:, :2] / projected[:, 2:3]
+    pixels[~(displacement_cam[:, 2] > 0)] = np.nan
+    return pixels

@@ -1,6 +1,6 @@
 """Pipeline steps, one module each, in pipeline order. A step never imports another step."""
 
-from rdc.steps import (export, filter_trajectories, georegister, localize_videos, occlusion_mesh, prepare_lidar,
+from rdc.steps import (eval_subset, export, filter_trajectories, georegister, localize_videos, occlusion_mesh, prepare_lidar,
                        prepare_pictures, prepare_videos, register_lidar, render_depth, sample_frames, sfm)
 
 ALL_STEPS = [
@@ -16,4 +16,5 @@ ALL_STEPS = [
     occlusion_mesh.STEP,
     render_depth.STEP,
     export.STEP,
+    eval_subset.STEP,
 ]

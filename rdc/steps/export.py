@@ -4,7 +4,9 @@
 in the first frame's camera, metres; NaN rows for frames without a pose), intrinsics.txt (3x3 K),
 camera.yaml (COLMAP model and params), `<frame>.jpg` and `<frame>.npy` (float32 depth, inf invalid),
 optional `<frame>.png` (KITTI: uint16 depth * 256, 0 invalid), metadata.csv, interpolated.txt,
-not_registered.txt.
+not_registered.txt, visualization.mp4 (2x2: image, ground truth, blend, occlusion depth; an orange
+border on interpolated frames). With `output_width`, images are resized (area), depth min-pooled
+(the nearest point of each output pixel) and the intrinsics scaled to match.
 """
 
 from __future__ import annotations
@@ -24,10 +26,21 @@ from rdc.io.cameras import write_camera_yaml
 from rdc.io.colmap import model_poses, photo_groups
 from rdc.io.metadata import read_table
 from rdc.io.poses import write_poses_txt
+from rdc.io.video import VideoWriter
+from rdc.io.visualize import depth_range, grid_frame, min_pool_depth, read_rgb, resized_camera
 from rdc.step import Context, Step
 from rdc.workspace import remove_path
 
 log = logging.getLogger("rdc.export")
+
+
+PHOTO_VIDEO_FPS = 2.0
+
+
+def video_fps(table: pd.DataFrame) -> float:
+    fps = table["fps"].to_numpy(float) if "fps" in table else np.array([])
+    fps = fps[np.isfinite(fps) & (fps > 0)]
+    return float(np.clip(fps[0], 1, 60)) if len(fps) else 10.0
 
 
 def relative_to_first(poses: list[np.ndarray | None]) -> np.ndarray:
@@ -48,28 +61,48 @@ def kitti_png(depth_m: np.ndarray) -> np.ndarray:
 
 
 def export_sequence(target: Path, names: list[str], images: list[Path], poses: list, camera: CameraModel,
-                    depth_dir: Path, table: pd.DataFrame | None, status: np.ndarray | None, section: dict) -> int:
+                    depth_dir: Path, table: pd.DataFrame | None, status: np.ndarray | None, section: dict,
+                    fps: float) -> int:
     target.mkdir(parents=True)
+    status = np.asarray(status if status is not None else ["registered"] * len(names))
+    width = section["output_width"]
+    out_camera = resized_camera(camera, width) if width and width != camera.width else camera
     write_poses_txt(target / "poses.txt", relative_to_first(poses))
-    np.savetxt(target / "intrinsics.txt", camera.calibration_matrix(), fmt="%.9g")
-    write_camera_yaml(target / "camera.yaml", camera)
-    written = 0
-    for name, image in zip(names, images):
-        depth_path = depth_dir / f"{name}.npy"
-        if not depth_path.is_file():
-            continue
-        shutil.copy(image, target / f"{name}{image.suffix.lower()}")
-        shutil.copy(depth_path, target / f"{name}.npy")
-        if section["kitti_png"]:
-            cv2.imwrite(str(target / f"{name}.png"), kitti_png(np.load(depth_path)))
-        written += 1
+    np.savetxt(target / "intrinsics.txt", out_camera.calibration_matrix(), fmt="%.9g")
+    write_camera_yaml(target / "camera.yaml", out_camera)
+    rendered = [(n, i, s) for n, i, s in zip(names, images, status) if (depth_dir / f"{n}.npy").is_file()]
+    video = None
+    if section["video"] and rendered:
+        near, far = depth_range([np.load(depth_dir / "occlusion" / f"{n}.npy") for n, _, _ in rendered[::10]])
+        video = VideoWriter(target / "visualization.mp4", fps, out_camera.width // 2 * 2, out_camera.height // 2 * 2)
+    try:
+        for name, image, frame_status in rendered:
+            depth = np.load(depth_dir / f"{name}.npy")
+            occlusion = np.load(depth_dir / "occlusion" / f"{name}.npy")
+            if out_camera is camera:
+                shutil.copy(image, target / f"{name}{image.suffix.lower()}")
+                rgb = read_rgb(image) if video else None
+            else:
+                rgb = cv2.resize(read_rgb(image), (out_camera.width, out_camera.height), interpolation=cv2.INTER_AREA)
+                cv2.imwrite(str(target / f"{name}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                            [cv2.IMWRITE_JPEG_QUALITY, 95])
+                depth = min_pool_depth(depth, out_camera.width, out_camera.height)
+                occlusion = min_pool_depth(occlusion, out_camera.width, out_camera.height, invalid=0.0)
+            np.save(target / f"{name}.npy", depth)
+            if section["kitti_png"]:
+                cv2.imwrite(str(target / f"{name}.png"), kitti_png(depth))
+            if video:
+                frame = grid_frame(rgb, depth, occlusion, near, far, frame_status == "interpolated")
+                video.write_rgb(frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2])
+    finally:
+        if video:
+            video.close()
     if table is not None:
         table.to_csv(target / "metadata.csv", index=False)
-    status = np.asarray(status if status is not None else ["registered"] * len(names))
     names_array = np.asarray(names)
     (target / "interpolated.txt").write_text("".join(f"{n}\n" for n in names_array[status == "interpolated"]))
     (target / "not_registered.txt").write_text("".join(f"{n}\n" for n in names_array[status == "not_registered"]))
-    return written
+    return len(rendered)
 
 
 def run(ctx: Context) -> None:
@@ -92,7 +125,7 @@ def run(ctx: Context) -> None:
         remove_path(target)
         exported[video] = export_sequence(target, table.name.tolist(), [ws / i for i in table.image], poses,
                                           camera, ctx.read("depth") / video, table, frames.status.to_numpy(),
-                                          ctx.section)
+                                          ctx.section, video_fps(table))
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     all_poses = model_poses(model)
     for group, names in photo_groups(model).items():
@@ -102,7 +135,7 @@ def run(ctx: Context) -> None:
         exported[group] = export_sequence(
             target, [Path(n).stem for n in names], [ws / n for n in names],
             [lidar_from_model.transform_cam_from_world(all_poses[n]) for n in names], camera,
-            ctx.read("depth") / group, None, None, ctx.section)
+            ctx.read("depth") / group, None, None, ctx.section, PHOTO_VIDEO_FPS)
     (out / "exported.txt").write_text("".join(f"{name} {count}\n" for name, count in exported.items()))
     ctx.report["sequences"] = exported
     log.info(f"exported to {output}: " + ", ".join(f"{k} ({v} frames)" for k, v in exported.items()))

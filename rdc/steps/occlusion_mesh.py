@@ -2,10 +2,15 @@
 
 Visibility transfer: each cloud point (subsampled at `mesh_resolution_m`) takes the images that see
 the nearest reconstruction point within `visibility_distance_m`. Its PCA normal is oriented towards
-those cameras (for points no camera sees, like their nearest oriented neighbour): this is what makes
-screened Poisson usable on an unordered cloud. The Poisson surface is trimmed where its density is
-low and where it strays from the cloud. Cloud points still far from the mesh (thin poles, chair
-legs) become splats: oriented squares with the 4th-neighbour distance as half size.
+those cameras (for points no camera sees, like their nearest oriented neighbour).
+
+Default method `delaunay` (Labatut et al. 2009): the points' tetrahedra are labelled free or matter
+by a graph cut over the point-camera rays (rdc.geometry.delaunay_mesh); the surface is closed, so a
+camera never sees through it. Points no camera sees vote along their oriented normal over a short
+distance, so that scanned but unseen surfaces still make matter. Alternative `poisson`: screened
+Poisson on the oriented normals (what makes Poisson usable on an unordered cloud), trimmed where its
+density is low and where it strays from the cloud. With both, cloud points still far from the mesh
+(thin poles, chair legs) become splats: oriented squares with the 4th-neighbour distance as half size.
 
 Writes `occlusion/`: mesh.ply, splats.ply, visibility.npz (points, offsets, image ids, image
 names), report.json (triangles, splats, cloud-to-mesh distance histogram).
@@ -22,6 +27,7 @@ import pycolmap
 from scipy.spatial import cKDTree
 
 from rdc.geometry.cloud_ops import to_open3d, voxel_subsample_index
+from rdc.geometry.delaunay_mesh import delaunay_graph_cut, rays_of
 from rdc.geometry.sim3 import Sim3
 from rdc.io.pointcloud import read_point_cloud
 from rdc.step import Context, Step
@@ -129,13 +135,10 @@ def splats(cloud_xyz, mesh, section, resolution):
     return splat_mesh, distance
 
 
-def run(ctx: Context) -> None:
-    section = ctx.section
+def mesh_input(ctx: Context, section, resolution):
+    """Subsampled cloud points (+ reconstruction points where the scan lacks), their visibility (CSR
+    of image ids), the camera centres by image id, and the image names by id."""
     cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
-    resolution = section["mesh_resolution_m"]
-    if resolution <= 0:
-        summary = json.loads((ctx.read("lidar") / "summary.json").read_text())
-        resolution = max(2 * summary["median_spacing_m"], 0.005)
     points = cloud.xyz[voxel_subsample_index(cloud.xyz, resolution)]
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
     reconstruction = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
@@ -144,36 +147,69 @@ def run(ctx: Context) -> None:
                                        section["visibility_distance_m"])
     if section["add_reconstruction_points"]:
         # Surfaces the cameras saw but the scan missed still have to occlude: the reconstruction's
-        # reliable points join the mesh input, with their own visibility.
+        # reliable points join the mesh input, with their own visibility. The Delaunay surface
+        # passes through its vertices, so there only where the scan has nothing (the SfM points'
+        # centimetres of noise would otherwise hide the scan's own points).
         sfm_xyz, sfm_offsets, sfm_ids, _ = reconstruction_visibility(reconstruction, lidar_from_model, 3, 2.0)
+        if section["method"] == "delaunay":
+            gap = 2 * resolution
+            far = cKDTree(points).query(sfm_xyz, distance_upper_bound=gap, workers=-1)[0] > gap
+            counts = np.diff(sfm_offsets)
+            sfm_ids = sfm_ids[np.repeat(far, counts)]
+            sfm_xyz, sfm_offsets = sfm_xyz[far], np.concatenate([[0], np.cumsum(counts[far])])
         points = np.vstack([points, sfm_xyz])
         offsets = np.concatenate([offsets, offsets[-1] + sfm_offsets[1:]])
         ids = np.concatenate([ids, sfm_ids])
+    names = {image_id: reconstruction.image(image_id).name for image_id in centers}
+    return points, offsets, ids, centers, names
+
+
+def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution):
+    ray_point, ray_end = rays_of(points, offsets, ids, centers, section["max_rays_per_point"])
+    if section["unseen_ray_length"] > 0:
+        unseen = np.flatnonzero(~seen)
+        ray_point = np.concatenate([ray_point, unseen])
+        ray_end = np.vstack([ray_end, points[unseen] + section["unseen_ray_length"] * resolution * normals[unseen]])
+    vertices, triangles, report = delaunay_graph_cut(points, ray_point, ray_end, resolution,
+                                                     section["quality_weight"])
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+    return mesh, report
+
+
+def run(ctx: Context) -> None:
+    section = ctx.section
+    resolution = section["mesh_resolution_m"]
+    if resolution <= 0:
+        summary = json.loads((ctx.read("lidar") / "summary.json").read_text())
+        resolution = max(2 * summary["median_spacing_m"], 0.005)
+    points, offsets, ids, centers, names = mesh_input(ctx, section, resolution)
     normals, seen = oriented_normals(points, offsets, ids, centers, resolution)
-    mesh, depth = poisson_mesh(points, normals, section, resolution)
+    if section["method"] == "delaunay":
+        mesh, method_report = graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution)
+    else:
+        mesh, depth = poisson_mesh(points, normals, section, resolution)
+        method_report = {"poisson_depth": depth}
     splat_mesh, distance = splats(points, mesh, section, resolution)
     out = ctx.output("occlusion", directory=True)
     o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
     o3d.io.write_triangle_mesh(str(out / "splats.ply"), splat_mesh)
-    names = {image_id: reconstruction.image(image_id).name for image_id in centers}
     np.savez_compressed(out / "visibility.npz", points=points.astype(np.float32), offsets=offsets, image_ids=ids,
                         known_ids=np.array(list(names)), known_names=np.array(list(names.values())))
     finite = distance[np.isfinite(distance)]
     hist, edges = np.histogram(np.clip(finite, 0, 10 * resolution), bins=20)
-    report = {"method": "poisson", "resolution_m": resolution, "poisson_depth": depth,
+    report = {"method": section["method"], "resolution_m": resolution, **method_report,
               "points": len(points), "points_seen": int(seen.sum()), "triangles": len(mesh.triangles),
               "splats": len(splat_mesh.triangles) // 2,
               "median_cloud_to_mesh_m": float(np.median(finite)) if len(finite) else None,
               "distance_histogram": {"edges_m": edges.tolist(), "counts": hist.tolist()}}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     ctx.report.update({k: report[k] for k in ("method", "triangles", "splats", "points_seen", "points")})
-    log.info(f"occlusion mesh: {report['triangles']} triangles (Poisson depth {depth}), {report['splats']} splats, "
+    log.info(f"occlusion mesh ({section['method']}): {report['triangles']} triangles, {report['splats']} splats, "
              f"{seen.mean():.0%} of {len(points)} points with visibility")
-
 
 STEP = Step(
     name="occlusion_mesh",
-    doc="occlusion mesh from the cloud: visibility transfer, camera-oriented normals, Poisson, splats",
+    doc="occlusion mesh from the cloud: visibility transfer, Delaunay graph cut (or Poisson), splats",
     run=run,
     config_keys=("occlusion_mesh",),
     reads=("lidar", "registration", "georegistered"),

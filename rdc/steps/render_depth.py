@@ -33,7 +33,7 @@ MIN_DEPTH_M = 0.05
 
 class FrameRenderer:
     def __init__(self, cloud_xyz: np.ndarray, meshes: list[o3d.geometry.TriangleMesh], threshold_m: float,
-                 keep_without_occluder: bool = False, boundary_px: int = 1, boundary_relative: float = 0.02):
+                 keep_without_occluder: bool = False, boundary_px: int = 3, boundary_relative: float = 0.02):
         self.cloud = np.asarray(cloud_xyz, float)
         self.threshold = threshold_m
         self.keep_without_occluder = keep_without_occluder
@@ -83,11 +83,26 @@ class FrameRenderer:
         np.minimum.at(depth, flat, z[visible].astype(np.float32))
         depth = depth.reshape(camera.height, camera.width)
         depth[self.boundary_mask(occlusion)] = np.inf
+        depth[self.behind_visible_points(depth)] = np.inf
         return depth
 
+    def behind_visible_points(self, depth: np.ndarray) -> np.ndarray:
+        """Ground truth just behind a visible foreground point of a neighbouring pixel: the gap
+        between the mesh's edge and the object's last scanned points, where the background shows."""
+        if self.boundary_px <= 0:
+            return np.zeros(depth.shape, bool)
+        import cv2
+
+        size = 2 * self.boundary_px + 1
+        nearest = cv2.erode(depth, np.ones((size, size), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(depth) & ((depth - nearest) > self.boundary_relative * nearest)
+
     def boundary_mask(self, occlusion: np.ndarray) -> np.ndarray:
-        """Pixels near a jump of the occlusion depth (silhouettes, grazing surfaces), where a point
-        of the pixel can be far from the depth at its centre (ETH3D masks silhouettes alike)."""
+        """Pixels on the far side of a jump of the occlusion depth (just behind a silhouette), where
+        points of the background show through the gap between the mesh's edge, which stops at the
+        last sampled point, and the true edge (ETH3D masks silhouettes alike). The near side keeps
+        its ground truth."""
         if self.boundary_px <= 0:
             return np.zeros(occlusion.shape, bool)
         import cv2
@@ -96,12 +111,8 @@ class FrameRenderer:
         kernel = np.ones((size, size), np.uint8)
         depth = np.where(occlusion > 0, occlusion, np.inf).astype(np.float32)
         nearest = cv2.erode(depth, kernel, borderType=cv2.BORDER_REPLICATE)
-        farthest = cv2.dilate(np.where(np.isfinite(depth), depth, 0).astype(np.float32), kernel,
-                              borderType=cv2.BORDER_REPLICATE)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            jump = (farthest - nearest) / nearest
-        return (jump > self.boundary_relative) | ~np.isfinite(nearest)
-
+        with np.errstate(invalid="ignore"):
+            return (depth - nearest) > self.boundary_relative * nearest
 
 def sequences(ctx: Context, lidar_from_model: Sim3):
     """(sequence, [(frame name, camera, cam_from_world in the cloud frame)]) for videos and photos."""
