@@ -25,7 +25,8 @@ def seen_points(count: int, seed: int = 0):
 
     rng = np.random.default_rng(seed)
     mesh = build_scene(np.random.default_rng(seed)).to_open3d()
-    points = np.asarray(mesh.sample_points_uniformly(count, seed=seed).points)
+    o3d.utility.random.seed(seed)
+    points = np.asarray(mesh.sample_points_uniformly(count).points)
     points += rng.normal(0, 0.003, points.shape)
     angle = rng.uniform(0, 2 * np.pi, 40)
     cameras = np.c_[14 * np.cos(angle), 14 * np.sin(angle), rng.uniform(3, 15, 40)]

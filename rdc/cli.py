@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 
 from rdc.errors import UserError
 
@@ -77,6 +78,15 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_demo(args) -> int:
+    from rdc.demo import run_demo
+
+    result = run_demo(Path(args.out), seed=args.seed)
+    print((Path(args.out) / "demo_report.md").read_text())
+    print(f"reports: {Path(args.out) / 'demo_report.md'}, {Path(args.out) / 'report' / 'summary.md'}")
+    return 0 if result else 1
+
+
 def _cmd_eval(args) -> int:
     from pathlib import Path
 
@@ -91,10 +101,16 @@ def _cmd_eval(args) -> int:
         if not sep or not name or not path:
             raise UserError(f"--pred {spec!r}: expected NAME=PATH")
         predictions[name] = Path(path)
+    poses = {}
+    for spec in args.pred_poses or []:
+        name, sep, path = spec.partition("=")
+        if not sep or name not in predictions:
+            raise UserError(f"--pred-poses {spec!r}: expected NAME=FOLDER with NAME one of the --pred names")
+        poses[name] = Path(path)
     bar = lambda frames: tqdm(frames, desc="eval", unit="frame", file=console_stream(), disable=None)  # noqa: E731
     summary = evaluate(Path(args.dataset), predictions, Path(args.out), args.list and Path(args.list),
                        args.fpv and Path(args.fpv), args.min_depth, args.max_depth, args.scale,
-                       args.interpolation, bar)
+                       args.interpolation, bar, poses)
     keys = ("MAE", "MRE", "SAE", "P_1.25", "abs_rel", "rmse", "a1")
     print("algorithm  " + "  ".join(f"{k:>8}" for k in keys))
     for name, values in summary.items():
@@ -143,11 +159,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--fpv", help="flight-path vector per frame (fpv.txt: frame x y)")
     ev.add_argument("--min-depth", type=float, default=0.01)
     ev.add_argument("--max-depth", type=float, default=250.0)
-    ev.add_argument("--scale", choices=("none", "median", "odometry"), default="none")
+    ev.add_argument("--scale", choices=("none", "median", "odometry"), default="none",
+                    help="median: per-image median ratio; odometry: per frame, true over predicted "
+                         "displacement to the next frame (the predictor's <sequence>/poses.txt)")
+    ev.add_argument("--pred-poses", action="append", metavar="NAME=FOLDER",
+                    help="where prediction NAME's <sequence>/poses.txt are (default: in its folder)")
     ev.add_argument("--interpolation", choices=("nearest", "linear"), default="nearest",
                     help="resizing of predictions of another resolution")
     ev.add_argument("--out", default="report", help="report folder")
     ev.set_defaults(func=_cmd_eval)
+
+    demo = sub.add_parser("demo", help="synthetic scene -> every step -> evaluation, checked against the truth")
+    _add_common(demo)
+    demo.add_argument("--out", default="rdc-demo", help="folder for the scene, its workspace and reports")
+    demo.add_argument("--seed", type=int, default=3, help="seed of the synthetic scene")
+    demo.set_defaults(func=_cmd_demo)
 
     synth = sub.add_parser("synth", help="generate a synthetic scene with exact ground truth")
     _add_common(synth)

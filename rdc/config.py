@@ -44,6 +44,9 @@ SCHEMA: dict[str, Any] = {
                       is_path=True),
     "output": _opt("output", str, "folder for the exported dataset", is_path=True),
     "crs": _opt("EPSG:2154", str, "projected CRS of the point cloud and of GPS once converted"),
+    "lidar": _opt("auto", str, "auto: the point clouds of Lidar/; none: no scan, the reconstruction's own "
+                  "points are the ground-truth cloud (sparse on a CPU, which has no dense stereo)",
+                  choices=("auto", "none")),
     "prepare_lidar": {
         "outlier_removal": _opt("statistical", str, "outlier filter: global statistics, ETH3D-like local "
                                 "statistics, or none", choices=("statistical", "local", "none")),
@@ -145,6 +148,8 @@ SCHEMA: dict[str, Any] = {
         "max_rays_per_point": _opt(8, int, "delaunay: camera rays per point at most", min=1),
         "quality_weight": _opt(0.01, float, "delaunay: weight of the surface-quality term against one ray's "
                                "vote", min=0.0),
+        "unseen_matter_weight": _opt(1.0, float, "delaunay: tetrahedra no ray crosses lean to matter with this "
+                                     "weight (one ray's vote is 1), closing scan holes cameras saw", min=0.0),
         "unseen_ray_length": _opt(5.0, float, "delaunay: points no camera sees vote along their normal over "
                                   "this many resolutions, so that they still make matter (0: no vote)", min=0.0),
         "poisson_max_depth": _opt(11, int, "largest octree depth of the Poisson reconstruction", min=6, max=13),
@@ -159,6 +164,10 @@ SCHEMA: dict[str, Any] = {
     "render_depth": {
         "occlusion_depth_threshold_m": _opt(0.01, float, "a cloud point is visible when at most this far "
                                             "behind the occlusion surface", min=0.0),
+        "workers": _opt(1, int, "frames rendered in parallel processes (0: one per core); ray casting "
+                        "already uses every core, so on few cores 1 is as fast", min=0),
+        "min_views": _opt(2, int, "cloud points fewer frames than this see unoccluded give no ground truth "
+                          "(0 or 1: keep all)", min=0),
         "without_occluder": _opt("drop", str, "cloud points in pixels where the occlusion geometry has a "
                                  "hole: dropped (safe) or kept", choices=("drop", "keep")),
         "boundary_mask_px": _opt(3, int, "mask ground truth this many pixels behind occlusion depth jumps "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import time
 import uuid
@@ -13,7 +15,7 @@ from pathlib import Path
 from rdc.config import section_hash
 from rdc.errors import UserError
 from rdc.step import Context, Step
-from rdc.workspace import Workspace, digest
+from rdc.workspace import Workspace, digest, remove_path
 
 log = logging.getLogger("rdc.pipeline")
 
@@ -73,7 +75,9 @@ class Pipeline:
 
     def _input_digests(self, step: Step) -> dict[str, str]:
         digests = {f"input:{rel}": digest(Path(self.config["input"]) / rel) for rel in step.inputs}
-        digests.update({artifact: digest(self.workspace.path(artifact)) for artifact in step.reads})
+        partial = dict(step.partial_reads)
+        digests.update({artifact: partial[artifact](self.workspace.root) if artifact in partial
+                        else digest(self.workspace.path(artifact)) for artifact in step.reads})
         for key in step.config_files:
             value = self.config
             for part in key.split("."):
@@ -100,7 +104,9 @@ class Pipeline:
             changed = [k for k in step.config_keys
                        if manifest.get("config", {}).get(k) != _jsonable(self.config.get(k))]
             return StepState(step, "stale", f"config changed: {', '.join(changed) or 'values'}")
-        for upstream in {s.name: s for s in self.producers(step).values()}.values():
+        partial = dict(step.partial_reads)
+        whole = {a: s for a, s in self.producers(step).items() if a not in partial}
+        for upstream in {s.name: s for s in whole.values()}.values():
             up_state = known[upstream.name]
             if up_state.state != "done":
                 return StepState(step, "stale", f"upstream {upstream.name} is {up_state.state}")
@@ -162,7 +168,9 @@ class Pipeline:
         inputs = self._input_digests(step)
         upstream = {s.name: (ws.read_manifest(s.name) or {}).get("run_id")
                     for s in self.producers(step).values()}
-        ctx = Context(self.config, ws, step)
+        fingerprint = hashlib.blake2b(json.dumps([section_hash(self.config, step.config_keys), inputs],
+                                                 sort_keys=True).encode(), digest_size=16).hexdigest()
+        ctx = Context(self.config, ws, step, fingerprint=fingerprint)
         started = time.time()
         try:
             step.run(ctx)
@@ -170,6 +178,7 @@ class Pipeline:
             ws.clear_tmp(list(step.writes))
             raise
         ws.commit(list(step.writes))
+        remove_path(ws.resume_path(step.name))
         manifest = {
             "step": step.name,
             "run_id": uuid.uuid4().hex,

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
@@ -11,6 +14,20 @@ from tqdm import tqdm
 
 from rdc.log import console_stream
 from rdc.workspace import Workspace
+
+
+UNIT_KEY = ".unit_key"
+
+
+def unit_key(*parts) -> str:
+    return hashlib.blake2b("\n".join(str(p) for p in parts).encode(), digest_size=16).hexdigest()
+
+
+def _link_or_copy(source: str, target: str) -> None:
+    try:
+        os.link(source, target)
+    except OSError:  # another file system, or links not allowed
+        shutil.copy2(source, target)
 
 
 @dataclass(frozen=True)
@@ -27,6 +44,10 @@ class Step:
     writes: tuple[str, ...] = ()
     # Dotted config keys holding paths of files the step reads (a manual fix the user drops in).
     config_files: tuple[str, ...] = ()
+    # (artifact, digest function of the workspace root) for reads of which the step uses a part
+    # only: that digest replaces the artifact's, and a rerun of its producer alone does not make the
+    # step stale (the SfM does not redo itself when a video is added).
+    partial_reads: tuple[tuple[str, Callable[[Path], str]], ...] = ()
 
 
 @dataclass
@@ -35,6 +56,7 @@ class Context:
     workspace: Workspace
     step: Step
     report: dict = field(default_factory=dict)
+    fingerprint: str = ""  # digest of the step's config and inputs: what a resumed run must share
 
     @property
     def section(self) -> dict:
@@ -60,6 +82,34 @@ class Context:
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
         return path
+
+    def reuse(self, artifact: str, unit: str, key: str) -> bool:
+        """Hard-link `unit` (a sub-folder of the committed `artifact`, one video say) into this run's
+        output when it was made from the same `key`: a step over independent units then redoes only
+        the new or changed ones. `key` must digest everything the unit was made from."""
+        previous = self.read(artifact) / unit
+        key_file = previous / UNIT_KEY
+        if not key_file.is_file() or key_file.read_text() != key:
+            return False
+        shutil.copytree(previous, self.output(artifact, directory=True) / unit, copy_function=_link_or_copy)
+        return True
+
+    def mark(self, artifact: str, unit: str, key: str) -> None:
+        """Record the key a unit of this run's output was made from (see `reuse`)."""
+        folder = self.output(artifact, directory=True) / unit
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / UNIT_KEY).write_text(key)
+
+    def resume_dir(self) -> Path:
+        """A folder for per-unit results (frames) that survives a crash of the step: a rerun with the
+        same config and inputs finds them there and skips that work; other inputs wipe it."""
+        folder = self.workspace.resume_path(self.step.name)
+        key = folder / "fingerprint.txt"
+        if folder.exists() and (not key.is_file() or key.read_text() != self.fingerprint):
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        key.write_text(self.fingerprint)
+        return folder
 
     def progress(self, iterable: Iterable, desc: str, total: int | None = None, unit: str = "it"):
         return tqdm(iterable, desc=f"{self.step.name}: {desc}", total=total, unit=unit,

@@ -58,6 +58,20 @@ def digest(path: Path) -> str:
     return hasher.hexdigest()
 
 
+def content_digest(path: Path) -> str:
+    """Digest of the contents of a file or of every file of a folder (names included), whatever the
+    files' times: a rewritten but identical artifact keeps it."""
+    path = Path(path)
+    if not path.exists():
+        return "missing"
+    hasher = hashlib.blake2b(digest_size=16)
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for file_path in files:
+        hasher.update(file_path.relative_to(path).as_posix().encode() if file_path != path else b"")
+        _file_digest(file_path, hasher)
+    return hasher.hexdigest()
+
+
 def remove_path(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path)
@@ -75,6 +89,10 @@ class Workspace:
     def tmp_path(self, artifact: str) -> Path:
         final = self.path(artifact)
         return final.with_name(TMP_PREFIX + final.name)
+
+    def resume_path(self, step_name: str) -> Path:
+        """Per-unit results of an interrupted run, kept across failures (removed once the step is done)."""
+        return self.root / ".resume" / step_name
 
     def manifest_path(self, step_name: str) -> Path:
         return self.root / MANIFEST_DIR / f"{step_name}.json"

@@ -162,3 +162,33 @@ def test_fpv_wise_error_plot_and_its_distances(dataset, tmp_path):
     filled = medians[np.isfinite(medians)]
     assert len(filled) >= 4 and np.all(np.diff(filled) > 0)
     assert filled[0] < 0.05 < filled[-1]
+
+
+def test_odometry_scale_uses_the_ratio_of_displacements(dataset, tmp_path):
+    """A predictor right up to a per-frame unknown scale, whose own poses carry that scale: the
+    odometry factor (true / predicted displacement to the next frame) undoes it exactly."""
+    import pandas as pd
+
+    root, gts = dataset
+    names = [f"{i:06d}" for i in range(len(gts))]
+    pd.DataFrame({"name": names}).to_csv(root / "seq" / "metadata.csv", index=False)
+    true_steps = np.array([0.8, 1.3])  # metres from frame 0 to 1 and 1 to 2
+    true_poses = np.zeros((3, 3, 4))
+    true_poses[:, :, :3] = np.eye(3)
+    true_poses[:, 2, 3] = np.concatenate([[0], np.cumsum(true_steps)])
+    np.savetxt(root / "seq" / "poses.txt", true_poses.reshape(3, 12))
+    predictor_scale = np.array([0.25, 0.4, 0.4])  # the last frame uses its previous step
+    predicted_poses = true_poses.copy()
+    predicted_poses[:, 2, 3] = np.concatenate([[0], np.cumsum(true_steps * predictor_scale[:2])])
+    pred = tmp_path / "pred"
+    (pred / "seq").mkdir(parents=True)
+    np.savetxt(pred / "seq" / "poses.txt", predicted_poses.reshape(3, 12))
+    for name, gt, scale in zip(names, gts, predictor_scale):
+        np.save(pred / "seq" / f"{name}.npy", (np.where(np.isfinite(gt), gt, 5.0) * scale).astype(np.float32))
+    scaled = evaluate(root, {"sfm": pred}, tmp_path / "r", scale="odometry")
+    assert scaled["sfm"]["MRE"] < 1e-6 and scaled["sfm"]["P_1.25"] == 1.0
+    unscaled = evaluate(root, {"sfm": pred}, tmp_path / "r2")
+    assert unscaled["sfm"]["MRE"] > 0.5
+    (pred / "seq" / "poses.txt").unlink()
+    with pytest.raises(UserError, match="poses.txt not found"):
+        evaluate(root, {"sfm": pred}, tmp_path / "r3", scale="odometry")

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from rdc.errors import UserError
+from rdc.eval.poses import odometry_scales
 from rdc.eval.metrics import (DELTAS, LOG_RATIO_BINS, LOG_RATIO_RANGE, Accumulator, histogram_quantiles,
                               valid_pairs)
 from rdc.plotting import pyplot
@@ -79,13 +80,12 @@ def median_scale(gt: np.ndarray, est: np.ndarray, min_depth: float, max_depth: f
 
 def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: Path | None = None,
              fpv_file: Path | None = None, min_depth: float = 1e-2, max_depth: float = 250.0,
-             scale: str = "none", interpolation: str = "nearest", progress=None) -> dict:
+             scale: str = "none", interpolation: str = "nearest", progress=None,
+             prediction_poses: dict[str, Path] | None = None) -> dict:
     dataset = Path(dataset)
     frames = dataset_frames(dataset, list_file)
     if not frames:
         raise UserError(f"{dataset}: no ground-truth frame (<sequence>/<frame>.npy) found")
-    if scale == "odometry":
-        raise UserError("--scale odometry is not available yet; use median or none")
     preds = {name: Prediction(name, path, interpolation) for name, path in predictions.items()}
     for pred in preds.values():
         if not pred.path.exists():
@@ -94,6 +94,15 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
         if missing:
             raise UserError(f"--pred {pred.name}: {len(missing)} of {len(frames)} frames missing, first: "
                             + ", ".join(missing[:3]))
+    odometry = {}
+    if scale == "odometry":  # one factor per frame from the predictor's own motion
+        for name, pred in preds.items():
+            poses_root = (prediction_poses or {}).get(name, pred.path)
+            odometry[name] = odometry_scales(dataset, poses_root, frames)
+            bad = [f for f in frames if not np.isfinite(odometry[name][f]) or odometry[name][f] <= 0]
+            if bad:
+                log.warning(f"{name}: no odometry scale for {len(bad)} frames (missing or zero motion), "
+                            f"first: {bad[0]}; they are left unscaled")
     fpv = read_fpv(fpv_file)
     accumulators = {name: Accumulator(min_depth, max_depth) for name in preds}
     iterator = progress(frames) if progress else frames
@@ -103,6 +112,9 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
             est = pred.load(frame, gt.shape)
             if scale == "median":
                 est = est * median_scale(gt, est, min_depth, max_depth)
+            elif scale == "odometry":
+                factor = odometry[name].get(frame, np.nan)
+                est = est * factor if np.isfinite(factor) and factor > 0 else est
             accumulators[name].add(gt, est, fpv.get(frame))
     out.mkdir(parents=True, exist_ok=True)
     summary = {name: acc.summary() for name, acc in accumulators.items()}

@@ -26,48 +26,99 @@ _FACE = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # face j: the ve
 
 
 @numba.njit(cache=True, inline="always")
-def _cross(a, b):
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+def _face_exit(points, simplices, tet, j, x0, x1, x2, d0, d1, d2):
+    """Ray parameter where x + t d crosses face j of tet (the face without vertex j), leaving the
+    tetrahedron; inf if the ray does not move outwards through it. Scalar code: no allocation."""
+    a, b, c, o = (simplices[tet, (j + 1) % 4], simplices[tet, (j + 2) % 4], simplices[tet, (j + 3) % 4],
+                  simplices[tet, j])
+    ax, ay, az = points[a, 0], points[a, 1], points[a, 2]
+    ux, uy, uz = points[b, 0] - ax, points[b, 1] - ay, points[b, 2] - az
+    vx, vy, vz = points[c, 0] - ax, points[c, 1] - ay, points[c, 2] - az
+    nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    if nx * (points[o, 0] - ax) + ny * (points[o, 1] - ay) + nz * (points[o, 2] - az) > 0:
+        nx, ny, nz = -nx, -ny, -nz  # outward
+    speed = nx * d0 + ny * d1 + nz * d2
+    if speed <= 0:
+        return np.inf
+    return (nx * (ax - x0) + ny * (ay - x1) + nz * (az - x2)) / speed
 
 
 @numba.njit(cache=True)
-def _walk(points, simplices, neighbors, origins, targets, start_tets, weight, facet_cap, source_cap,
-          first, last, max_steps):
-    """Walk rays origin -> target through the tetrahedra, voting the crossed facets free.
+def _locate(points, simplices, neighbors, tet, q0, q1, q2, max_steps):
+    """The tetrahedron containing q, walking from `tet` along the segment from its centroid to q;
+    -1 when q is outside the hull."""
+    x0 = x1 = x2 = 0.0
+    for k in range(4):
+        x0 += 0.25 * points[simplices[tet, k], 0]
+        x1 += 0.25 * points[simplices[tet, k], 1]
+        x2 += 0.25 * points[simplices[tet, k], 2]
+    d0, d1, d2 = q0 - x0, q1 - x1, q2 - x2
+    remaining = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if remaining == 0.0:
+        return tet
+    d0, d1, d2 = d0 / remaining, d1 / remaining, d2 / remaining
+    entry = -1
+    for _ in range(max_steps):
+        best_t, best_j = np.inf, -1
+        for j in range(4):
+            if j != entry:
+                t = _face_exit(points, simplices, tet, j, x0, x1, x2, d0, d1, d2)
+                if t < best_t:
+                    best_t, best_j = t, j
+        if best_j < 0 or best_t >= remaining:
+            return tet
+        best_t = max(best_t, 0.0)
+        neighbour = neighbors[tet, best_j]
+        if neighbour < 0:
+            return -1
+        x0, x1, x2 = x0 + best_t * d0, x1 + best_t * d1, x2 + best_t * d2
+        remaining -= best_t
+        entry = -1
+        for k in range(4):
+            if neighbors[neighbour, k] == tet:
+                entry = k
+        tet = neighbour
+    return tet
+
+
+@numba.njit(cache=True)
+def _walk(points, simplices, neighbors, vertex_tets, ray_point, targets, offset, behind, weight,
+          facet_cap, source_cap, sink_cap, first, last, max_steps):
+    """Walk the rays from points[ray_point] + offset towards their targets through the tetrahedra.
 
     facet_cap[t, j] accumulates the capacity of the edge from t's neighbour across face j into t
     (the ray comes from the neighbour's side); source_cap[t] where the ray leaves the hull or ends
-    in t (the camera's cell).
+    in t (the camera's cell); sink_cap for the cell `behind` the point, on the far side from the camera.
     """
     lost = 0
     for r in range(first, last):
-        tet = start_tets[r]
+        p = ray_point[r]
+        p0, p1, p2 = points[p, 0], points[p, 1], points[p, 2]
+        d0, d1, d2 = targets[r, 0] - p0, targets[r, 1] - p1, targets[r, 2] - p2
+        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if length <= offset:
+            continue
+        d0, d1, d2 = d0 / length, d1 / length, d2 / length
+        start = vertex_tets[p]
+        if start < 0:  # a duplicate point qhull left out of the tetrahedra
+            continue
+        back = _locate(points, simplices, neighbors, start, p0 - behind * d0, p1 - behind * d1, p2 - behind * d2,
+                       max_steps)
+        if back >= 0:
+            sink_cap[back] += weight
+        x0, x1, x2 = p0 + offset * d0, p1 + offset * d1, p2 + offset * d2
+        tet = _locate(points, simplices, neighbors, start, x0, x1, x2, max_steps)
         if tet < 0:
             continue
-        x = origins[r].copy()
-        direction = targets[r] - x
-        remaining = np.sqrt(np.sum(direction * direction))
-        if remaining == 0.0:
-            continue
-        direction /= remaining
+        remaining = length - offset
         entry = -1
         for _ in range(max_steps):
             best_t, best_j = np.inf, -1
             for j in range(4):
-                if j == entry:
-                    continue
-                a = points[simplices[tet, (j + 1) % 4]]
-                b = points[simplices[tet, (j + 2) % 4]]
-                c = points[simplices[tet, (j + 3) % 4]]
-                normal = _cross(b - a, c - a)
-                if np.dot(normal, points[simplices[tet, j]] - a) > 0:
-                    normal = -normal  # outward
-                speed = np.dot(normal, direction)
-                if speed <= 0:
-                    continue
-                t = np.dot(normal, a - x) / speed
-                if t < best_t:
-                    best_t, best_j = t, j
+                if j != entry:
+                    t = _face_exit(points, simplices, tet, j, x0, x1, x2, d0, d1, d2)
+                    if t < best_t:
+                        best_t, best_j = t, j
             if best_j < 0:
                 lost += 1
                 break
@@ -80,7 +131,7 @@ def _walk(points, simplices, neighbors, origins, targets, start_tets, weight, fa
                 source_cap[tet] += weight
                 break
             facet_cap[tet, best_j] += weight
-            x += best_t * direction
+            x0, x1, x2 = x0 + best_t * d0, x1 + best_t * d1, x2 + best_t * d2
             remaining -= best_t
             entry = -1
             for k in range(4):
@@ -93,16 +144,19 @@ def _walk(points, simplices, neighbors, origins, targets, start_tets, weight, fa
 
 
 @numba.njit(parallel=True, cache=True)
-def _walk_all(points, simplices, neighbors, origins, targets, start_tets, weight, n_chunks, max_steps):
+def _walk_all(points, simplices, neighbors, vertex_tets, ray_point, targets, offset, behind, weight, n_chunks,
+              max_steps):
     n_tets = len(simplices)
     facet_caps = np.zeros((n_chunks, n_tets, 4), np.float32)
     source_caps = np.zeros((n_chunks, n_tets), np.float32)
+    sink_caps = np.zeros((n_chunks, n_tets), np.float32)
     lost = np.zeros(n_chunks, np.int64)
-    bounds = np.linspace(0, len(origins), n_chunks + 1).astype(np.int64)
+    bounds = np.linspace(0, len(ray_point), n_chunks + 1).astype(np.int64)
     for chunk in numba.prange(n_chunks):
-        lost[chunk] = _walk(points, simplices, neighbors, origins, targets, start_tets, weight,
-                            facet_caps[chunk], source_caps[chunk], bounds[chunk], bounds[chunk + 1], max_steps)
-    return facet_caps.sum(axis=0), source_caps.sum(axis=0), lost.sum()
+        lost[chunk] = _walk(points, simplices, neighbors, vertex_tets, ray_point, targets, offset, behind, weight,
+                            facet_caps[chunk], source_caps[chunk], sink_caps[chunk], bounds[chunk],
+                            bounds[chunk + 1], max_steps)
+    return facet_caps.sum(axis=0), source_caps.sum(axis=0), sink_caps.sum(axis=0), lost.sum()
 
 
 @numba.njit(cache=True)
@@ -173,7 +227,8 @@ def rays_of(points, offsets, image_ids, centers_by_id, max_rays_per_point: int):
 
 
 def delaunay_graph_cut(points: np.ndarray, ray_point: np.ndarray, ray_end: np.ndarray, resolution_m: float,
-                       quality_weight: float = 0.01, behind_m: float | None = None):
+                       quality_weight: float = 0.01, behind_m: float | None = None,
+                       unseen_matter_weight: float = 0.0):
     """Closed surface (vertices, triangles) of the points, from rays points[ray_point] -> ray_end
     (the cameras that see each point); and a report."""
     timings, report = {}, {}
@@ -185,19 +240,12 @@ def delaunay_graph_cut(points: np.ndarray, ray_point: np.ndarray, ray_end: np.nd
     timings["delaunay_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    owner, cameras = ray_point, ray_end
-    direction = cameras - points[owner]
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    step = 1e-3 * resolution_m
-    origins = points[owner] + step * direction
-    start_tets = tetrahedralization.find_simplex(origins).astype(np.int64)
+    vertex_tets = tetrahedralization.vertex_to_simplex.astype(np.int64)
     behind = behind_m if behind_m is not None else resolution_m
-    behind_tets = tetrahedralization.find_simplex(points[owner] - behind * direction)
     n_chunks = max(1, min(numba.get_num_threads(), os.cpu_count() or 1, 4))
-    facet_cap, source_cap, lost = _walk_all(points, simplices, neighbors, origins, cameras, start_tets,
-                                            1.0, n_chunks, 100_000)
-    sink_cap = np.zeros(len(simplices), np.float32)
-    np.add.at(sink_cap, behind_tets[behind_tets >= 0], 1.0)
+    facet_cap, source_cap, sink_cap, lost = _walk_all(
+        points, simplices, neighbors, vertex_tets, np.asarray(ray_point, np.int64),
+        np.ascontiguousarray(ray_end, np.float64), 1e-3 * resolution_m, behind, 1.0, n_chunks, 100_000)
     timings["rays_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -206,19 +254,27 @@ def delaunay_graph_cut(points: np.ndarray, ray_point: np.ndarray, ray_end: np.nd
     graph = maxflow.Graph[float](len(simplices), len(pairs))
     nodes = graph.add_nodes(len(simplices))
     t, j, u, k = pairs.T
-    # t -> u is crossed by rays coming from t's side into u: recorded as facet_cap[u, k]
-    graph.add_edges(t, u, facet_cap[u, k] + quality, facet_cap[t, j] + quality)
-    graph.add_grid_tedges(nodes, source_cap.astype(np.float64), sink_cap.astype(np.float64))
+    # Graph source = matter, sink = free space: tetrahedra no vote reaches either way (behind scan
+    # holes, where neither the scan nor the reconstruction has a point) are left on the source side
+    # by the solver, so they occlude rather than let a camera see through the hole. The edge
+    # t -> u (free space) is cut when u is free and t matter; the ray votes against it come from
+    # u's side into t: facet_cap[t, j].
+    graph.add_edges(t, u, facet_cap[t, j] + quality, facet_cap[u, k] + quality)
+    matter_cap = sink_cap.astype(np.float64)
+    if unseen_matter_weight > 0:
+        never_crossed = (facet_cap.sum(axis=1) + source_cap) == 0
+        matter_cap[never_crossed] += unseen_matter_weight
+    graph.add_grid_tedges(nodes, matter_cap, source_cap.astype(np.float64))
     flow = graph.maxflow()
-    inside = graph.get_grid_segments(nodes)
+    inside = ~graph.get_grid_segments(nodes)
     timings["graph_cut_s"] = time.perf_counter() - start
 
     triangles = surface_triangles(points, simplices, neighbors, inside)
     used = np.unique(triangles)
     remap = np.full(len(points), -1, np.int64)
     remap[used] = np.arange(len(used))
-    report.update({"tetrahedra": len(simplices), "rays": len(owner), "rays_lost": int(lost),
-                   "rays_starting_outside": int((start_tets < 0).sum()), "inside_tetrahedra": int(inside.sum()),
+    report.update({"tetrahedra": len(simplices), "rays": len(ray_point), "rays_lost": int(lost),
+                   "inside_tetrahedra": int(inside.sum()),
                    "cut_cost": float(flow), **{key: round(value, 2) for key, value in timings.items()}})
     return points[used], remap[triangles], report
 

@@ -108,3 +108,20 @@ def read_tables(workspace: Path, folders=("pictures", "videos")) -> pd.DataFrame
     """Every `<folder>/<sequence>/metadata.csv` of the workspace in one table (empty if none)."""
     tables = [read_table(p) for folder in folders for p in sorted((Path(workspace) / folder).glob("*/metadata.csv"))]
     return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=COLUMNS)
+
+
+def sampled_videos_digest(workspace_root: Path) -> str:
+    """Content digest of the metadata of the videos the frame sampling used (all of them before the
+    first sampling): what the SfM depends on, so that adding a video does not redo it."""
+    import hashlib
+
+    from rdc.workspace import digest
+
+    root = Path(workspace_root)
+    used = root / "sampling" / "videos.txt"
+    if used.is_file():
+        videos = used.read_text().split()
+    else:
+        videos = sorted(p.parent.name for p in (root / "videos").glob("*/metadata.csv"))
+    parts = [f"{v}:{digest(root / 'videos' / v / 'metadata.csv')}" for v in videos]
+    return hashlib.blake2b("\n".join(parts).encode(), digest_size=16).hexdigest()

@@ -192,3 +192,9 @@ def write_cloud_ply(path: str | Path, cloud: PointCloud) -> None:
 
 def find_clouds(folder: Path) -> list[Path]:
     return sorted(p for p in Path(folder).rglob("*") if p.is_file() and p.suffix.lower() in CLOUD_SUFFIXES)
+
+
+def ground_truth_cloud_dir(lidar_dir: Path, registration_dir: Path) -> Path:
+    """Where the ground-truth cloud (cloud.ply + summary.json) is: the scan's, or in no-lidar mode
+    the reconstruction's points that register_lidar wrote."""
+    return registration_dir if (Path(registration_dir) / "cloud.ply").is_file() else lidar_dir

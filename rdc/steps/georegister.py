@@ -20,6 +20,7 @@ from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import write_model
 from rdc.io.metadata import read_tables
 from rdc.step import Context, Step
+from rdc.io.metadata import sampled_videos_digest
 
 log = logging.getLogger("rdc.georegister")
 
@@ -92,5 +93,6 @@ STEP = Step(
     run=run,
     config_keys=("georegister",),
     reads=("sfm", "pictures", "videos"),
+    partial_reads=(("videos", sampled_videos_digest),),
     writes=("georegistered",),
 )

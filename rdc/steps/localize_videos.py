@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 import pycolmap
 
+from rdc.config import section_hash
 from rdc.errors import UserError
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.refine import refine_camera, refine_pose
@@ -33,7 +34,8 @@ from rdc.io.colmap import CPU, cam_from_world, extract_camera_group, extraction_
 from rdc.io.colmap import poses_only_model, write_model
 from rdc.io.metadata import read_table
 from rdc.io.video import SequentialFrameReader
-from rdc.step import Context, Step
+from rdc.step import Context, Step, unit_key
+from rdc.workspace import digest
 
 log = logging.getLogger("rdc.localize_videos")
 
@@ -326,14 +328,24 @@ def run(ctx: Context) -> None:
     database_path = out / "database.db"
     shutil.copy(ctx.read("sfm") / "database.db", database_path)
     report = {}
+    model_run = (ctx.workspace.read_manifest("georegister") or {}).get("run_id")
+    section_key = section_hash(ctx.config, ("localize_videos", "sfm"))
     for metadata_path in sorted(ctx.read("videos").glob("*/metadata.csv")):
         table = read_table(metadata_path)
         video = table.sequence.iloc[0]
         if table.no_groundtruth.astype(bool).all():
             continue
+        key = unit_key(digest(metadata_path), model_run, section_key)
+        if ctx.reuse("localized", video, key):  # localized against this same model before
+            failed = (out / video / "failed.txt").read_text().split()
+            report[video] = {"frames": len(table), "localized": len(table) - len(failed), "failed": len(failed),
+                             "reused": True}
+            log.info(f"{video}: localized before against the same model, kept")
+            continue
         result = localize_video(ctx, table, reconstruction, database_path, georegistered, out)
         video_dir = out / video
         video_dir.mkdir()
+        ctx.mark("localized", video, key)
         rows = pd.DataFrame(result["rows"], columns=["frame", "name", "source", "inliers"]).sort_values("frame")
         rows.to_csv(video_dir / "localization.csv", index=False)
         failed = sorted(set(table.name) - set(rows[rows.source != "failed"].name))

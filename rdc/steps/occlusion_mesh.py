@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 from rdc.geometry.cloud_ops import to_open3d, voxel_subsample_index
 from rdc.geometry.delaunay_mesh import delaunay_graph_cut, rays_of
 from rdc.geometry.sim3 import Sim3
-from rdc.io.pointcloud import read_point_cloud
+from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.occlusion_mesh")
@@ -138,14 +138,14 @@ def splats(cloud_xyz, mesh, section, resolution):
 def mesh_input(ctx: Context, section, resolution):
     """Subsampled cloud points (+ reconstruction points where the scan lacks), their visibility (CSR
     of image ids), the camera centres by image id, and the image names by id."""
-    cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
+    cloud = read_point_cloud(ground_truth_cloud_dir(ctx.read("lidar"), ctx.read("registration")) / "cloud.ply")
     points = cloud.xyz[voxel_subsample_index(cloud.xyz, resolution)]
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
     reconstruction = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     model_xyz, model_offsets, model_ids, centers = reconstruction_visibility(reconstruction, lidar_from_model)
     offsets, ids = transfer_visibility(points, model_xyz, model_offsets, model_ids,
                                        section["visibility_distance_m"])
-    if section["add_reconstruction_points"]:
+    if section["add_reconstruction_points"] and ctx.config["lidar"] != "none":
         # Surfaces the cameras saw but the scan missed still have to occlude: the reconstruction's
         # reliable points join the mesh input, with their own visibility. The Delaunay surface
         # passes through its vertices, so there only where the scan has nothing (the SfM points'
@@ -171,7 +171,8 @@ def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolu
         ray_point = np.concatenate([ray_point, unseen])
         ray_end = np.vstack([ray_end, points[unseen] + section["unseen_ray_length"] * resolution * normals[unseen]])
     vertices, triangles, report = delaunay_graph_cut(points, ray_point, ray_end, resolution,
-                                                     section["quality_weight"])
+                                                     section["quality_weight"],
+                                                     unseen_matter_weight=section["unseen_matter_weight"])
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
     return mesh, report
 
@@ -180,7 +181,8 @@ def run(ctx: Context) -> None:
     section = ctx.section
     resolution = section["mesh_resolution_m"]
     if resolution <= 0:
-        summary = json.loads((ctx.read("lidar") / "summary.json").read_text())
+        cloud_dir = ground_truth_cloud_dir(ctx.read("lidar"), ctx.read("registration"))
+        summary = json.loads((cloud_dir / "summary.json").read_text())
         resolution = max(2 * summary["median_spacing_m"], 0.005)
     points, offsets, ids, centers, names = mesh_input(ctx, section, resolution)
     normals, seen = oriented_normals(points, offsets, ids, centers, resolution)
@@ -211,7 +213,7 @@ STEP = Step(
     name="occlusion_mesh",
     doc="occlusion mesh from the cloud: visibility transfer, Delaunay graph cut (or Poisson), splats",
     run=run,
-    config_keys=("occlusion_mesh",),
+    config_keys=("occlusion_mesh", "lidar"),
     reads=("lidar", "registration", "georegistered"),
     writes=("occlusion",),
 )

@@ -41,8 +41,39 @@ def _warn_on_units(name: str, cloud: PointCloud) -> None:
                     "cloud to a metric CRS first (e.g. with PDAL or CloudCompare)")
 
 
+def gps_centroid(ctx: Context) -> np.ndarray:
+    """No scan: the local frame is centred on the median GPS position of the photos and videos
+    (zero when none has a position); computed once, so videos added later keep the same frame."""
+    import pandas as pd
+
+    from rdc.io.exif import read_exif
+    from rdc.io.metadata import local_positions
+
+    tables = [pd.read_csv(csv) for csv in sorted(ctx.input("Videos").glob("*_metadata.csv"))]
+    photos = [p for p in sorted(ctx.input("Pictures").glob("*/*")) if p.suffix.lower() in (".jpg", ".jpeg", ".tif", ".tiff")]
+    rows = [read_exif(p) for p in photos]
+    tables.append(pd.DataFrame([{k: r.get(k, np.nan) for k in ("latitude", "longitude", "altitude")} for r in rows]))
+    positions = [local_positions(t, ctx.config["crs"], np.zeros(3), "GPS") for t in tables
+                 if len(t) and (all(c in t for c in ("x", "y", "z")) or all(c in t for c in ("latitude", "longitude", "altitude")))]
+    xyz = np.concatenate(positions) if positions else np.zeros((0, 3))
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    return np.round(np.median(xyz, axis=0)) if len(xyz) else np.zeros(3)
+
+
+def run_without_lidar(ctx: Context) -> None:
+    centroid = gps_centroid(ctx)
+    np.savetxt(ctx.output("centroid.txt"), centroid[None], fmt="%.6f",
+               header="median GPS position (x y z, CRS units; no scan); local = original - centroid")
+    out = ctx.output("lidar", directory=True)
+    (out / "summary.json").write_text(json.dumps({"points": 0, "lidar": "none", "centroid": centroid.tolist()}))
+    ctx.report["lidar"] = "none"
+    log.info("no lidar: the reconstruction's points will be the ground-truth cloud")
+
+
 def run(ctx: Context) -> None:
     section = ctx.section
+    if ctx.config["lidar"] == "none":
+        return run_without_lidar(ctx)
     paths = find_clouds(ctx.input("Lidar"))
     if not paths:
         raise UserError(f"{ctx.input('Lidar')}: no point cloud found (supported: {', '.join(CLOUD_SUFFIXES)})")
@@ -121,7 +152,7 @@ STEP = Step(
     name="prepare_lidar",
     doc="read, shift by a float64 centroid, clean, align and merge the point clouds of Lidar/",
     run=run,
-    config_keys=("prepare_lidar",),
+    config_keys=("prepare_lidar", "lidar"),
     inputs=("Lidar",),
     writes=("centroid.txt", "lidar"),
 )

@@ -16,7 +16,9 @@ import pandas as pd
 from rdc.errors import UserError
 from rdc.io.metadata import read_user_metadata, write_table
 from rdc.io.video import VIDEO_SUFFIXES, extract_frames, frame_name, probe
-from rdc.step import Context, Step
+from rdc.config import section_hash
+from rdc.step import Context, Step, unit_key
+from rdc.workspace import digest
 
 log = logging.getLogger("rdc.prepare_videos")
 
@@ -73,7 +75,13 @@ def run(ctx: Context) -> None:
     centroid = np.loadtxt(ctx.read("centroid.txt"), ndmin=1)
     out = ctx.output("videos", directory=True)
     summary = {}
+    section_key = section_hash(ctx.config, ("prepare_videos", "crs"))
     for video, no_gt in videos:
+        csv = video.with_name(f"{video.stem}_metadata.csv")
+        key = unit_key(digest(video), digest(csv), no_gt, section_key, centroid.tolist())
+        if ctx.reuse("videos", video.stem, key):
+            log.info(f"{video.name}: unchanged, frames kept")
+            continue
         info = probe(video)
         table = metadata_table(video, info, no_gt, section, ctx.config["crs"], centroid)
         video_dir = out / video.stem
@@ -85,6 +93,7 @@ def run(ctx: Context) -> None:
         write_table(video_dir / "metadata.csv", table)
         (video_dir / "source.txt").write_text(str(video.resolve()) + "\n")
         (video_dir / "lowfps.txt").write_text("\n".join(table.loc[table.lowfps, "name"]) + "\n")
+        ctx.mark("videos", video.stem, key)
         (video_dir / "chunks").mkdir()
         for chunk, rows in table.groupby("chunk"):
             (video_dir / "chunks" / f"chunk_{chunk:03d}.txt").write_text("\n".join(rows["name"]) + "\n")

@@ -24,7 +24,7 @@ import pycolmap
 from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
-from rdc.geometry.cloud_ops import point_to_plane_icp_with_scale, to_open3d
+from rdc.geometry.cloud_ops import median_spacing, point_to_plane_icp_with_scale, to_open3d
 from rdc.geometry.sim3 import Sim3
 from rdc.io.meshlab import read_mlp, write_mlp
 from rdc.io.pointcloud import read_point_cloud, write_ply
@@ -215,11 +215,26 @@ def plot_report(path: Path, report: dict, threshold: float) -> None:
     plt.close(fig)
 
 
+def run_without_lidar(ctx: Context, source_xyz, source_rgb, georegistered: bool) -> None:
+    """No scan: the reconstruction's reliable points become the ground-truth cloud, as they are."""
+    out = ctx.output("registration", directory=True)
+    np.savetxt(out / "lidar_from_model.txt", np.eye(4), fmt="%.12g")
+    write_ply(out / "cloud.ply", source_xyz, source_rgb)
+    summary = {"lidar": "none", "points": len(source_xyz), "median_spacing_m": median_spacing(source_xyz),
+               "georegistered": georegistered, "method": "none"}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "report.json").write_text(json.dumps(summary, indent=2))
+    ctx.report.update(summary)
+    log.info(f"no lidar: {len(source_xyz)} reconstruction points are the ground-truth cloud")
+
+
 def run(ctx: Context) -> None:
     section = ctx.section
     reconstruction = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     georegistered = json.loads((ctx.read("georegistered") / "report.json").read_text())["georegistered"]
     source_xyz, source_rgb = model_points(reconstruction)
+    if ctx.config["lidar"] == "none":
+        return run_without_lidar(ctx, source_xyz, source_rgb, georegistered)
     if len(source_xyz) < 20:
         raise UserError(f"the reconstruction has {len(source_xyz)} reliable points: too few to register")
     cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
@@ -270,7 +285,7 @@ STEP = Step(
     name="register_lidar",
     doc="register the reconstruction to the point cloud (ICP with scale; global search without GPS)",
     run=run,
-    config_keys=("register_lidar",),
+    config_keys=("register_lidar", "lidar"),
     config_files=("register_lidar.manual_matrix",),
     reads=("georegistered", "lidar"),
     writes=("registration",),

@@ -7,6 +7,12 @@ truth: cloud points in front of the camera and inside the image's undistortion r
 fold-over never brings far points in), projected to the pixel they fall in, kept when
 z <= occlusion z + `occlusion_depth_threshold_m`, the nearest per pixel; inf where none.
 
+A first pass counts the frames that see each point unoccluded; points fewer than `min_views` frames
+see give no ground truth (one frame alone often sees a point through a gap of the occlusion mesh).
+The cloud is sorted into blocks: a frame only projects the points of the blocks in its frustum, in
+chunks of bounded size. Frames render in `workers` processes; an interrupted run resumes at the
+frames it had not written, and a sequence whose inputs did not change (a video added later) is kept.
+
 Writes `depth/<sequence>/<frame>.npy` (ground truth, float32) and
 `depth/<sequence>/occlusion/<frame>.npy` (float32), and depth/report.json.
 """
@@ -15,6 +21,8 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
+import os
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +30,13 @@ import open3d as o3d
 import pycolmap
 
 from rdc.geometry.camera import CameraModel
+from rdc.geometry.frustum import PointBlocks
 from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import model_poses, photo_groups
-from rdc.io.pointcloud import read_point_cloud
-from rdc.step import Context, Step
+from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
+from rdc.config import section_hash
+from rdc.step import Context, Step, unit_key
+from rdc.workspace import content_digest
 
 log = logging.getLogger("rdc.render_depth")
 MIN_DEPTH_M = 0.05
@@ -34,7 +45,7 @@ MIN_DEPTH_M = 0.05
 class FrameRenderer:
     def __init__(self, cloud_xyz: np.ndarray, meshes: list[o3d.geometry.TriangleMesh], threshold_m: float,
                  keep_without_occluder: bool = False, boundary_px: int = 3, boundary_relative: float = 0.02):
-        self.cloud = np.asarray(cloud_xyz, float)
+        self.blocks = cloud_xyz if isinstance(cloud_xyz, PointBlocks) else PointBlocks(cloud_xyz)
         self.threshold = threshold_m
         self.keep_without_occluder = keep_without_occluder
         self.boundary_px, self.boundary_relative = boundary_px, boundary_relative
@@ -49,11 +60,14 @@ class FrameRenderer:
             rays = camera.pixel_rays().reshape(-1, 3)
             finite = np.isfinite(rays).all(axis=1)
             radius2 = (rays[finite, 0] ** 2 + rays[finite, 1] ** 2).max()
-            self._rays[camera] = (np.where(finite[:, None], rays, 0.0), finite, radius2 * 1.0001)
+            margin = 1e-3  # normalized units: the frustum test stays conservative at the image's edge
+            x_bounds = (rays[finite, 0].min() - margin, rays[finite, 0].max() + margin)
+            y_bounds = (rays[finite, 1].min() - margin, rays[finite, 1].max() + margin)
+            self._rays[camera] = (np.where(finite[:, None], rays, 0.0), finite, radius2 * 1.0001, x_bounds, y_bounds)
         return self._rays[camera]
 
     def occlusion(self, camera: CameraModel, cam_from_world: np.ndarray) -> np.ndarray:
-        rays, finite, _ = self._camera_rays(camera)
+        rays, finite = self._camera_rays(camera)[:2]
         rotation, translation = cam_from_world[:, :3], cam_from_world[:, 3]
         center = -rotation.T @ translation
         directions = rays @ rotation  # camera-space z of each direction is 1: t_hit is the depth
@@ -64,27 +78,44 @@ class FrameRenderer:
         return depth.reshape(camera.height, camera.width)
 
     def ground_truth(self, camera: CameraModel, cam_from_world: np.ndarray, occlusion: np.ndarray) -> np.ndarray:
-        _, _, radius2 = self._camera_rays(camera)
-        points = self.cloud @ cam_from_world[:, :3].T + cam_from_world[:, 3]
-        z = points[:, 2]
-        front = z > MIN_DEPTH_M
-        normalized = points[front, :2] / z[front, None]
-        inside = (normalized ** 2).sum(axis=1) <= radius2
-        points, z = points[front][inside], z[front][inside]
-        pixels = camera.project(points)
-        col, row = np.floor(pixels[:, 0]).astype(int), np.floor(pixels[:, 1]).astype(int)
-        valid = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
-        col, row, z = col[valid], row[valid], z[valid]
-        occluder = occlusion[row, col]
-        # Through a hole of the occlusion geometry a point may be hidden: trust it only if asked.
-        visible = ((occluder <= 0) & self.keep_without_occluder) | ((occluder > 0) & (z <= occluder + self.threshold))
-        flat = row[visible] * camera.width + col[visible]
         depth = np.full(camera.width * camera.height, np.inf, np.float32)
-        np.minimum.at(depth, flat, z[visible].astype(np.float32))
+        for _, flat, z in self._visible_parts(camera, cam_from_world, occlusion):
+            np.minimum.at(depth, flat, z)
         depth = depth.reshape(camera.height, camera.width)
         depth[self.boundary_mask(occlusion)] = np.inf
         depth[self.behind_visible_points(depth)] = np.inf
         return depth
+
+    def visible_point_indices(self, camera: CameraModel, cam_from_world: np.ndarray,
+                              occlusion: np.ndarray) -> np.ndarray:
+        """Indices (into self.blocks.xyz) of the points the occlusion geometry does not hide."""
+        parts = [index for index, _, _ in self._visible_parts(camera, cam_from_world, occlusion)]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+    def _visible_parts(self, camera, cam_from_world, occlusion):
+        _, _, radius2, x_bounds, y_bounds = self._camera_rays(camera)
+        blocks = self.blocks.visible(cam_from_world, x_bounds, y_bounds, MIN_DEPTH_M)
+        for part in self.blocks.chunks(blocks):
+            index, flat, z = self._visible_points(self.blocks.xyz[part], camera, cam_from_world, occlusion, radius2)
+            yield index + part.start, flat, z
+
+    def _visible_points(self, xyz, camera, cam_from_world, occlusion, radius2):
+        """Index, flat pixel index and depth of the points of `xyz` the occlusion geometry does not hide."""
+        points = xyz.astype(np.float64) @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+        index = np.arange(len(points))
+        z = points[:, 2]
+        front = z > MIN_DEPTH_M
+        points, z, index = points[front], z[front], index[front]
+        inside = ((points[:, :2] / z[:, None]) ** 2).sum(axis=1) <= radius2
+        points, z, index = points[inside], z[inside], index[inside]
+        pixels = camera.project(points)
+        col, row = np.floor(pixels[:, 0]).astype(int), np.floor(pixels[:, 1]).astype(int)
+        valid = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
+        col, row, z, index = col[valid], row[valid], z[valid], index[valid]
+        occluder = occlusion[row, col]
+        # Through a hole of the occlusion geometry a point may be hidden: trust it only if asked.
+        visible = ((occluder <= 0) & self.keep_without_occluder) | ((occluder > 0) & (z <= occluder + self.threshold))
+        return index[visible], row[visible] * camera.width + col[visible], z[visible].astype(np.float32)
 
     def behind_visible_points(self, depth: np.ndarray) -> np.ndarray:
         """Ground truth just behind a visible foreground point of a neighbouring pixel: the gap
@@ -135,30 +166,97 @@ def _frames(reconstruction, lidar_from_model: Sim3, prefix: str | None):
     return sorted(frames, key=lambda f: f[0])
 
 
+def seen_by_enough_frames(ctx, blocks: PointBlocks, mesh_paths, options, lidar_from_model, min_views: int):
+    """The cloud without the points fewer than `min_views` frames see unoccluded: a point only one
+    frame sees is often one seen through a gap of the occlusion geometry."""
+    _start_worker(blocks, mesh_paths, options)
+    renderer = _WORKER["renderer"]
+    counts = np.zeros(len(blocks.xyz), np.uint16)
+    frames = [frame for _, sequence_frames in sequences(ctx, lidar_from_model) for frame in sequence_frames]
+    for _, camera, pose in ctx.progress(frames, "counting the frames that see each point", unit="frame"):
+        seen = renderer.visible_point_indices(camera, pose, renderer.occlusion(camera, pose))
+        counts[seen] = np.minimum(counts[seen].astype(np.int64) + 1, 65535)
+    keep = counts >= min_views
+    log.info(f"{keep.sum()} of {len(keep)} cloud points seen by at least {min_views} frames")
+    return PointBlocks(blocks.xyz[keep])
+
+
+def sequence_key(ctx: Context, sequence: str) -> str:
+    """What a sequence's depth maps are made from: its poses and cameras, the cloud, the occlusion
+    geometry, the registration and this step's config (adding a video re-renders only that one)."""
+    trajectory = ctx.read("trajectories") / sequence
+    poses = content_digest(trajectory) if trajectory.is_dir() else ctx.workspace.read_manifest("georegister")["run_id"]
+    runs = [(ctx.workspace.read_manifest(step) or {}).get("run_id")
+            for step in ("prepare_lidar", "register_lidar", "occlusion_mesh")]
+    return unit_key(poses, *runs, section_hash(ctx.config, ctx.step.config_keys))
+
+
+_WORKER: dict = {}
+
+
+def _start_worker(blocks: PointBlocks, mesh_paths: list[str], options: tuple) -> None:
+    meshes = [o3d.io.read_triangle_mesh(path) for path in mesh_paths]
+    _WORKER["renderer"] = FrameRenderer(blocks, meshes, *options)
+
+
+def _render_frame(task) -> float:
+    """Render one frame into the resume folder (atomic renames: a killed run leaves no torn file)."""
+    folder, name, camera, pose = task
+    renderer = _WORKER["renderer"]
+    occlusion = renderer.occlusion(camera, pose)
+    depth = renderer.ground_truth(camera, pose, occlusion)
+    for target, array in ((folder / "occlusion" / f"{name}.npy", occlusion), (folder / f"{name}.npy", depth)):
+        partial = target.with_name(f".{target.stem}.partial.npy")
+        np.save(partial, array)
+        os.replace(partial, target)
+    return float(np.isfinite(depth).mean())
+
+
 def run(ctx: Context) -> None:
     section = ctx.section
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
-    cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
-    meshes = [o3d.io.read_triangle_mesh(str(ctx.read("occlusion") / name)) for name in ("mesh.ply", "splats.ply")]
-    renderer = FrameRenderer(cloud.xyz, meshes, section["occlusion_depth_threshold_m"],
-                             section["without_occluder"] == "keep", section["boundary_mask_px"],
-                             section["boundary_relative_depth"])
+    cloud = read_point_cloud(ground_truth_cloud_dir(ctx.read("lidar"), ctx.read("registration")) / "cloud.ply")
+    blocks = PointBlocks(cloud.xyz)
+    del cloud
+    mesh_paths = [str(ctx.read("occlusion") / name) for name in ("mesh.ply", "splats.ply")]
+    options = (section["occlusion_depth_threshold_m"], section["without_occluder"] == "keep",
+               section["boundary_mask_px"], section["boundary_relative_depth"])
+    if section["min_views"] > 1:
+        blocks = seen_by_enough_frames(ctx, blocks, mesh_paths, options, lidar_from_model, section["min_views"])
+    scratch = ctx.resume_dir()  # frames of an interrupted run with the same inputs are kept
+    all_frames = list(sequences(ctx, lidar_from_model))
+    keys, tasks = {}, []
+    for sequence, frames in all_frames:
+        keys[sequence] = sequence_key(ctx, sequence)
+        if ctx.reuse("depth", sequence, keys[sequence]):
+            log.info(f"{sequence}: rendered before from the same inputs, kept")
+            continue
+        (scratch / sequence / "occlusion").mkdir(parents=True, exist_ok=True)
+        tasks += [(scratch / sequence, name, camera, pose) for name, camera, pose in frames
+                  if not (scratch / sequence / f"{name}.npy").is_file()]
+    done = sum(len(frames) for _, frames in all_frames) - len(tasks)
+    if done:
+        log.info(f"resuming: {done} frames already rendered, {len(tasks)} to go")
+    workers = min(section["workers"] or os.cpu_count() or 1, max(len(tasks), 1))
+    if workers > 1:
+        pool = multiprocessing.get_context("fork").Pool(workers, _start_worker, (blocks, mesh_paths, options))
+        with pool:
+            list(ctx.progress(pool.imap_unordered(_render_frame, tasks), "rendering", total=len(tasks), unit="frame"))
+    else:
+        _start_worker(blocks, mesh_paths, options)
+        for task in ctx.progress(tasks, "rendering", unit="frame"):
+            _render_frame(task)
     out = ctx.output("depth", directory=True)
     report = {}
-    for sequence, frames in sequences(ctx, lidar_from_model):
-        (out / sequence / "occlusion").mkdir(parents=True)
-        coverage = []
-        for name, camera, pose in ctx.progress(frames, f"rendering {sequence}", unit="frame"):
-            occlusion = renderer.occlusion(camera, pose)
-            depth = renderer.ground_truth(camera, pose, occlusion)
-            np.save(out / sequence / f"{name}.npy", depth)
-            np.save(out / sequence / "occlusion" / f"{name}.npy", occlusion)
-            coverage.append(float(np.isfinite(depth).mean()))
+    for sequence, frames in all_frames:
+        if (scratch / sequence).is_dir():
+            os.replace(scratch / sequence, out / sequence)
+            ctx.mark("depth", sequence, keys[sequence])
+        coverage = [float(np.isfinite(np.load(out / sequence / f"{name}.npy")).mean()) for name, _, _ in frames]
         report[sequence] = {"frames": len(frames), "mean_gt_pixel_share": float(np.mean(coverage)) if coverage else 0}
         log.info(f"{sequence}: {len(frames)} frames, {report[sequence]['mean_gt_pixel_share']:.1%} of pixels with GT")
     (out / "report.json").write_text(json.dumps(report, indent=2))
     ctx.report.update(report)
-
 
 STEP = Step(
     name="render_depth",

@@ -24,7 +24,7 @@ from sklearn.cluster import KMeans
 
 from rdc.errors import UserError
 from rdc.geometry.poses import rotation_from_wxyz
-from rdc.io.metadata import read_tables
+from rdc.io.metadata import read_tables, sampled_videos_digest
 from rdc.plotting import pyplot
 from rdc.step import Context, Step
 
@@ -143,6 +143,8 @@ def run(ctx: Context) -> None:
     sampled = pd.concat([photos.assign(source="photo"), chosen.assign(source="video")], ignore_index=True)
     out = ctx.output("sampling", directory=True)
     (out / "frames.txt").write_text("\n".join(sampled["image"]) + "\n")
+    used = sorted(videos["sequence"].astype(str).unique()) if len(videos) else []
+    (out / "videos.txt").write_text("".join(f"{v}\n" for v in used))  # what a later video is not
     sampled[["sequence", "name", "image", "source", "x", "y", "z"]].to_csv(out / "sampled.csv", index=False)
     (out / "coverage.json").write_text(json.dumps(report, indent=2))
     plot_top_view(out / "top_view.png", photos, videos, chosen)
@@ -175,5 +177,6 @@ STEP = Step(
     run=run,
     config_keys=("sample_frames",),
     reads=("pictures", "videos"),
+    partial_reads=(("videos", sampled_videos_digest),),
     writes=("sampling",),
 )

@@ -20,6 +20,7 @@ from rdc.io.colmap import CPU, extract_camera_group, extraction_options, match_p
 from rdc.io.metadata import read_tables
 from rdc.step import Context, Step
 from rdc.workspace import remove_path
+from rdc.io.metadata import sampled_videos_digest
 
 log = logging.getLogger("rdc.sfm")
 
@@ -164,5 +165,6 @@ STEP = Step(
     config_keys=("sfm",),
     inputs=("Masks",),
     reads=("sampling", "pictures", "videos"),
+    partial_reads=(("videos", sampled_videos_digest),),
     writes=("sfm",),
 )
