@@ -1,0 +1,78 @@
+"""The whole tool as a user drives it: videos added later, no-lidar mode, `rdc demo`."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rdc.config import load_config
+from rdc.eval.truth import compare_folders
+from rdc.io.poses import read_poses_txt
+from rdc.pipeline import Pipeline
+
+
+@pytest.fixture(scope="module")
+def scene_copy(synth_small_rendered, synth_small, tmp_path_factory):
+    """A private copy of the rendered small scene (the shared one is read-only)."""
+    Pipeline(synth_small_rendered).run()  # export and eval_subset too
+    target = tmp_path_factory.mktemp("scene_copy") / "scene"
+    shutil.copytree(synth_small, target, symlinks=True)
+    return target
+
+
+def test_a_video_added_later_is_localized_and_rendered_without_redoing_the_sfm(scene_copy):
+    videos = scene_copy / "input" / "Videos"
+    shutil.copy(videos / "flight_pass.mp4", videos / "flight_again.mp4")
+    shutil.copy(videos / "flight_pass_metadata.csv", videos / "flight_again_metadata.csv")
+    ws = scene_copy / "workspace"
+    kept_file = ws / "localized" / "flight_orbit" / "localization.csv"
+    inode_before = kept_file.stat().st_ino
+    ran = Pipeline(load_config(scene_copy / "scene.yaml")).run()
+    assert not {"sample_frames", "sfm", "georegister", "register_lidar", "occlusion_mesh"} & set(ran)
+    assert {"prepare_videos", "localize_videos", "render_depth", "export"} <= set(ran)
+    assert kept_file.stat().st_ino == inode_before  # the old video's localization kept, not redone
+    # the added video is the pass flight again: the same poses, localized on their own
+    again = read_poses_txt(scene_copy / "output" / "flight_again" / "poses.txt")
+    first = read_poses_txt(scene_copy / "output" / "flight_pass" / "poses.txt")
+    valid = np.isfinite(again).all(axis=(1, 2)) & np.isfinite(first).all(axis=(1, 2))
+    assert valid.mean() > 0.95
+    assert np.median(np.linalg.norm(again[valid, :, 3] - first[valid, :, 3], axis=1)) < 0.01
+    assert len(list((ws / "depth" / "flight_again").glob("*.npy"))) == 60
+    assert len(list((scene_copy / "output" / "flight_again").glob("*.npy"))) == 60
+
+
+@pytest.mark.slow
+def test_no_lidar_mode_makes_ground_truth_from_the_reconstruction(synth_small, tmp_path, capsys):
+    target = tmp_path / "scene"
+    shutil.copytree(synth_small / "input", target / "input", ignore=shutil.ignore_patterns("Lidar"))
+    shutil.copytree(synth_small / "truth", target / "truth")
+    config_text = (synth_small / "scene.yaml").read_text() + "lidar: none\n"
+    (target / "scene.yaml").write_text(config_text)
+    Pipeline(load_config(target / "scene.yaml")).run()
+    registration = json.loads((target / "workspace" / "registration" / "report.json").read_text())
+    assert registration["method"] == "none" and registration["points"] > 1000
+    totals = compare_folders(target / "workspace" / "depth", target / "truth")
+    overall = totals["all"]
+    with capsys.disabled():
+        print(f"\nno lidar: GT on {overall['gt_share']:.3%} of pixels, {overall['within_1pct_share']:.2%} within 1 %, "
+              f"ghosts {overall['ghost_share']:.2%}")
+    assert overall["gt"] > 0 and overall["within_1pct_share"] > 0.8
+
+
+@pytest.mark.slow
+def test_demo_meets_the_ground_truth_thresholds(tmp_path):
+    out = tmp_path / "demo"
+    result = subprocess.run([sys.executable, "-m", "rdc.cli", "demo", "--out", str(out)],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads((out / "demo_report.json").read_text())
+    overall = report["ground_truth"]["all"]
+    assert overall["within_1pct_share"] >= 0.995 and overall["ghost_share"] < 0.001
+    localized = sum(p["localized"] for p in report["poses"].values())
+    frames = sum(p["frames"] for p in report["poses"].values())
+    assert localized / frames >= 0.98
+    for name in ("demo_report.md", "report/summary.md", "report/log_ratio.png", "report/error_vs_fpv.png"):
+        assert (out / name).stat().st_size > 0
