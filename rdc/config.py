@@ -170,7 +170,7 @@ SCHEMA: dict[str, Any] = {
                           "(0 or 1: keep all)", min=0),
         "without_occluder": _opt("drop", str, "cloud points in pixels where the occlusion geometry has a "
                                  "hole: dropped (safe) or kept", choices=("drop", "keep")),
-        "boundary_mask_px": _opt(3, int, "mask ground truth this many pixels behind occlusion depth jumps "
+        "boundary_mask_px": _opt(4, int, "mask ground truth this many pixels behind occlusion depth jumps "
                                  "and behind visible foreground points (0: no mask)", min=0),
         "boundary_relative_depth": _opt(0.02, float, "a jump: depth range over the neighbourhood above "
                                         "this fraction of the depth", min=0.0),

@@ -41,3 +41,26 @@ def test_ground_truth_from_exact_inputs(synth_small, exact_renderer, sequence, c
         print(f"\n{sequence}: {totals['gt'] / totals['pixels']:.1%} of pixels with GT, {within:.3%} within 1 %, "
               f"{ghost:.3%} ghosts")
     assert within >= 0.995 and ghost < 0.001
+
+
+def test_frustum_culling_never_drops_a_point_of_the_view():
+    from rdc.geometry.camera import CameraModel
+    from rdc.geometry.frustum import PointBlocks
+    from rdc.geometry.poses import look_at
+
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-50, 50, (200_000, 3)).astype(np.float32)
+    blocks = PointBlocks(xyz, target_blocks=2000)
+    camera = CameraModel("PINHOLE", 640, 480, (400.0, 400.0, 320.0, 240.0))
+    for seed in range(5):
+        center = rng.uniform(-30, 30, 3)
+        rotation = look_at(center, rng.uniform(-30, 30, 3))
+        pose = np.hstack([rotation, (-rotation @ center)[:, None]])
+        cam = blocks.xyz.astype(float) @ rotation.T + pose[:, 3]
+        x, y = cam[:, 0] / cam[:, 2] * 400 + 320, cam[:, 1] / cam[:, 2] * 400 + 240
+        in_view = (cam[:, 2] > 0.05) & (x >= 0) & (x < 640) & (y >= 0) & (y < 480)  # brute force
+        kept = np.zeros(len(xyz), bool)
+        for part in blocks.chunks(blocks.visible(pose, (-0.801, 0.801), (-0.601, 0.601), 0.05), max_points=5000):
+            kept[part] = True
+        assert in_view.any() and (kept | ~in_view).all()
+        assert kept.mean() < 0.6  # and it does cull

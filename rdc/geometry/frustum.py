@@ -3,6 +3,7 @@ chunks of bounded size (a 100M-point cloud renders without a second copy of it p
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -54,3 +55,48 @@ class PointBlocks:
             size += end - self.starts[block]
         if start is not None:
             yield slice(start, end)
+
+
+@numba.njit(cache=True)
+def points_in_view(xyz, rotation, translation, min_depth, radius2):
+    """Indices and camera coordinates (float64) of the points in front of the camera (z > min_depth)
+    and inside the normalized radius sqrt(radius2): one pass, no temporary arrays of the chunk's size."""
+    count = 0
+    index = np.empty(len(xyz), np.int64)
+    for i in range(len(xyz)):
+        x = rotation[0, 0] * xyz[i, 0] + rotation[0, 1] * xyz[i, 1] + rotation[0, 2] * xyz[i, 2] + translation[0]
+        y = rotation[1, 0] * xyz[i, 0] + rotation[1, 1] * xyz[i, 1] + rotation[1, 2] * xyz[i, 2] + translation[1]
+        z = rotation[2, 0] * xyz[i, 0] + rotation[2, 1] * xyz[i, 1] + rotation[2, 2] * xyz[i, 2] + translation[2]
+        if z > min_depth and x * x + y * y <= radius2 * z * z:
+            index[count] = i
+            count += 1
+    index = index[:count]
+    cam = np.empty((count, 3))
+    for k in range(count):
+        i = index[k]
+        for row in range(3):
+            cam[k, row] = (rotation[row, 0] * xyz[i, 0] + rotation[row, 1] * xyz[i, 1]
+                           + rotation[row, 2] * xyz[i, 2] + translation[row])
+    return index, cam
+
+
+@numba.njit(cache=True)
+def unoccluded(pixels, depth, index, occlusion, threshold, keep_without_occluder):
+    """The projected points that fall in the image and lie at most `threshold` behind the occlusion
+    depth of their pixel: (index, flat pixel, depth as float32)."""
+    height, width = occlusion.shape
+    out_index = np.empty(len(index), np.int64)
+    out_flat = np.empty(len(index), np.int64)
+    out_depth = np.empty(len(index), np.float32)
+    count = 0
+    for k in range(len(index)):
+        col, row = np.floor(pixels[k, 0]), np.floor(pixels[k, 1])
+        if not (0 <= col < width and 0 <= row < height):
+            continue
+        occluder = occlusion[int(row), int(col)]
+        # Through a hole of the occlusion geometry a point may be hidden: trust it only if asked.
+        if (occluder <= 0 and keep_without_occluder) or (occluder > 0 and depth[k] <= occluder + threshold):
+            out_index[count], out_flat[count] = index[k], int(row) * width + int(col)
+            out_depth[count] = depth[k]
+            count += 1
+    return out_index[:count], out_flat[:count], out_depth[:count]

@@ -30,7 +30,7 @@ import open3d as o3d
 import pycolmap
 
 from rdc.geometry.camera import CameraModel
-from rdc.geometry.frustum import PointBlocks
+from rdc.geometry.frustum import PointBlocks, points_in_view, unoccluded
 from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import model_poses, photo_groups
 from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
@@ -44,7 +44,7 @@ MIN_DEPTH_M = 0.05
 
 class FrameRenderer:
     def __init__(self, cloud_xyz: np.ndarray, meshes: list[o3d.geometry.TriangleMesh], threshold_m: float,
-                 keep_without_occluder: bool = False, boundary_px: int = 3, boundary_relative: float = 0.02):
+                 keep_without_occluder: bool = False, boundary_px: int = 4, boundary_relative: float = 0.02):
         self.blocks = cloud_xyz if isinstance(cloud_xyz, PointBlocks) else PointBlocks(cloud_xyz)
         self.threshold = threshold_m
         self.keep_without_occluder = keep_without_occluder
@@ -101,21 +101,11 @@ class FrameRenderer:
 
     def _visible_points(self, xyz, camera, cam_from_world, occlusion, radius2):
         """Index, flat pixel index and depth of the points of `xyz` the occlusion geometry does not hide."""
-        points = xyz.astype(np.float64) @ cam_from_world[:, :3].T + cam_from_world[:, 3]
-        index = np.arange(len(points))
-        z = points[:, 2]
-        front = z > MIN_DEPTH_M
-        points, z, index = points[front], z[front], index[front]
-        inside = ((points[:, :2] / z[:, None]) ** 2).sum(axis=1) <= radius2
-        points, z, index = points[inside], z[inside], index[inside]
+        index, points = points_in_view(xyz, np.ascontiguousarray(cam_from_world[:, :3], np.float64),
+                                       np.ascontiguousarray(cam_from_world[:, 3], np.float64), MIN_DEPTH_M, radius2)
         pixels = camera.project(points)
-        col, row = np.floor(pixels[:, 0]).astype(int), np.floor(pixels[:, 1]).astype(int)
-        valid = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
-        col, row, z, index = col[valid], row[valid], z[valid], index[valid]
-        occluder = occlusion[row, col]
-        # Through a hole of the occlusion geometry a point may be hidden: trust it only if asked.
-        visible = ((occluder <= 0) & self.keep_without_occluder) | ((occluder > 0) & (z <= occluder + self.threshold))
-        return index[visible], row[visible] * camera.width + col[visible], z[visible].astype(np.float32)
+        return unoccluded(pixels, points[:, 2], index, np.ascontiguousarray(occlusion, np.float32), self.threshold,
+                          self.keep_without_occluder)
 
     def behind_visible_points(self, depth: np.ndarray) -> np.ndarray:
         """Ground truth just behind a visible foreground point of a neighbouring pixel: the gap
@@ -212,19 +202,9 @@ def _render_frame(task) -> float:
     return float(np.isfinite(depth).mean())
 
 
-def run(ctx: Context) -> None:
-    section = ctx.section
-    lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
-    cloud = read_point_cloud(ground_truth_cloud_dir(ctx.read("lidar"), ctx.read("registration")) / "cloud.ply")
-    blocks = PointBlocks(cloud.xyz)
-    del cloud
-    mesh_paths = [str(ctx.read("occlusion") / name) for name in ("mesh.ply", "splats.ply")]
-    options = (section["occlusion_depth_threshold_m"], section["without_occluder"] == "keep",
-               section["boundary_mask_px"], section["boundary_relative_depth"])
-    if section["min_views"] > 1:
-        blocks = seen_by_enough_frames(ctx, blocks, mesh_paths, options, lidar_from_model, section["min_views"])
-    scratch = ctx.resume_dir()  # frames of an interrupted run with the same inputs are kept
-    all_frames = list(sequences(ctx, lidar_from_model))
+def plan(ctx: Context, scratch: Path, all_frames: list) -> tuple[dict, list]:
+    """Each sequence's key, and the frames to render: not those of a sequence kept from the last run
+    (same key) nor those an interrupted run already wrote into `scratch`."""
     keys, tasks = {}, []
     for sequence, frames in all_frames:
         keys[sequence] = sequence_key(ctx, sequence)
@@ -234,10 +214,11 @@ def run(ctx: Context) -> None:
         (scratch / sequence / "occlusion").mkdir(parents=True, exist_ok=True)
         tasks += [(scratch / sequence, name, camera, pose) for name, camera, pose in frames
                   if not (scratch / sequence / f"{name}.npy").is_file()]
-    done = sum(len(frames) for _, frames in all_frames) - len(tasks)
-    if done:
-        log.info(f"resuming: {done} frames already rendered, {len(tasks)} to go")
-    workers = min(section["workers"] or os.cpu_count() or 1, max(len(tasks), 1))
+    return keys, tasks
+
+
+def render_all(ctx: Context, tasks: list, blocks: PointBlocks, mesh_paths: list[str], options: tuple) -> None:
+    workers = min(ctx.section["workers"] or os.cpu_count() or 1, max(len(tasks), 1))
     if workers > 1:
         pool = multiprocessing.get_context("fork").Pool(workers, _start_worker, (blocks, mesh_paths, options))
         with pool:
@@ -246,6 +227,27 @@ def run(ctx: Context) -> None:
         _start_worker(blocks, mesh_paths, options)
         for task in ctx.progress(tasks, "rendering", unit="frame"):
             _render_frame(task)
+
+
+def run(ctx: Context) -> None:
+    section = ctx.section
+    lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
+    scratch = ctx.resume_dir()  # frames of an interrupted run with the same inputs are kept
+    all_frames = list(sequences(ctx, lidar_from_model))
+    keys, tasks = plan(ctx, scratch, all_frames)
+    done = sum(len(frames) for _, frames in all_frames) - len(tasks)
+    if done:
+        log.info(f"{done} frames kept from an earlier run, {len(tasks)} to render")
+    if tasks:
+        cloud = read_point_cloud(ground_truth_cloud_dir(ctx.read("lidar"), ctx.read("registration")) / "cloud.ply")
+        blocks = PointBlocks(cloud.xyz)
+        del cloud
+        mesh_paths = [str(ctx.read("occlusion") / name) for name in ("mesh.ply", "splats.ply")]
+        options = (section["occlusion_depth_threshold_m"], section["without_occluder"] == "keep",
+                   section["boundary_mask_px"], section["boundary_relative_depth"])
+        if section["min_views"] > 1:
+            blocks = seen_by_enough_frames(ctx, blocks, mesh_paths, options, lidar_from_model, section["min_views"])
+        render_all(ctx, tasks, blocks, mesh_paths, options)
     out = ctx.output("depth", directory=True)
     report = {}
     for sequence, frames in all_frames:
@@ -257,6 +259,7 @@ def run(ctx: Context) -> None:
         log.info(f"{sequence}: {len(frames)} frames, {report[sequence]['mean_gt_pixel_share']:.1%} of pixels with GT")
     (out / "report.json").write_text(json.dumps(report, indent=2))
     ctx.report.update(report)
+
 
 STEP = Step(
     name="render_depth",
