@@ -145,6 +145,8 @@ SCHEMA: dict[str, Any] = {
         "add_reconstruction_points": _opt(True, bool, "mesh the reconstruction's reliable points with the "
                                           "cloud, so that surfaces the scan missed still occlude (delaunay: "
                                           "only those farther than 2 resolutions from the cloud)"),
+        "colmap_vis": _opt(False, bool, "also write the visibility in COLMAP's fused.ply + fused.ply.vis layout "
+                           "(image ids of georegistered/model), e.g. for COLMAP's own mesher"),
         "max_rays_per_point": _opt(8, int, "delaunay: camera rays per point at most", min=1),
         "quality_weight": _opt(0.01, float, "delaunay: weight of the surface-quality term against one ray's "
                                "vote", min=0.0),
@@ -164,6 +166,8 @@ SCHEMA: dict[str, Any] = {
     "render_depth": {
         "occlusion_depth_threshold_m": _opt(0.01, float, "a cloud point is visible when at most this far "
                                             "behind the occlusion surface", min=0.0),
+        "confidence": _opt(False, bool, "also write per-pixel confidence: visible points per pixel and the "
+                           "distance to the nearest occlusion depth jump"),
         "workers": _opt(1, int, "frames rendered in parallel processes (0: one per core); ray casting "
                         "already uses every core, so on few cores 1 is as fast", min=0),
         "min_views": _opt(2, int, "cloud points fewer frames than this see unoccluded give no ground truth "

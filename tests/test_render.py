@@ -1,5 +1,8 @@
 """The depth renderer itself, fed the exact truth (mesh, poses, cameras): what it loses is its own."""
 
+import tempfile
+from pathlib import Path
+
 import laspy
 import numpy as np
 import open3d as o3d
@@ -44,14 +47,12 @@ def test_ground_truth_from_exact_inputs(synth_small, exact_renderer, sequence, c
 
 
 def test_frustum_culling_never_drops_a_point_of_the_view():
-    from rdc.geometry.camera import CameraModel
     from rdc.geometry.frustum import PointBlocks
     from rdc.geometry.poses import look_at
 
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-50, 50, (200_000, 3)).astype(np.float32)
     blocks = PointBlocks(xyz, target_blocks=2000)
-    camera = CameraModel("PINHOLE", 640, 480, (400.0, 400.0, 320.0, 240.0))
     for seed in range(5):
         center = rng.uniform(-30, 30, 3)
         rotation = look_at(center, rng.uniform(-30, 30, 3))
@@ -64,3 +65,29 @@ def test_frustum_culling_never_drops_a_point_of_the_view():
             kept[part] = True
         assert in_view.any() and (kept | ~in_view).all()
         assert kept.mean() < 0.6  # and it does cull
+
+
+def test_confidence_counts_points_and_measures_the_distance_to_silhouettes(synth_small, exact_renderer):
+    seq = synth_small / "truth" / "flight_orbit"
+    pose = read_poses_txt(seq / "cam_from_world.txt")[10]
+    camera = read_camera_yaml(seq / "camera.yaml")
+    occlusion = exact_renderer.occlusion(camera, pose)
+    counts = np.zeros((camera.height, camera.width), np.int32)
+    depth = exact_renderer.ground_truth(camera, pose, occlusion, counts)
+    assert (counts[np.isfinite(depth)] > 0).all() and counts.max() >= 2
+    distance = exact_renderer.boundary_distance_px(occlusion)
+    sky = occlusion == 0
+    sky_beside_geometry = sky[1:-1] & (~sky[:-2] | ~sky[2:])  # a sky pixel under or over the scene
+    assert sky_beside_geometry.any() and (distance[1:-1][sky_beside_geometry] == 0).all()
+    # ground truth is never in the masked band just behind a silhouette: most of it lies farther
+    assert np.median(distance[np.isfinite(depth)]) > exact_renderer.boundary_px
+
+
+def test_colmap_vis_layout():
+    import struct
+
+    from rdc.io.colmap import write_fused_vis
+
+    path = Path(tempfile.mkdtemp()) / "fused.ply.vis"
+    write_fused_vis(path, np.array([0, 2, 3]), np.array([5, 7, 9]))
+    assert path.read_bytes() == struct.pack("<QIIIII", 2, 2, 5, 7, 1, 9)

@@ -81,3 +81,24 @@ def photo_groups(reconstruction: pycolmap.Reconstruction) -> dict[str, list[str]
         if name.startswith("pictures/"):
             groups.setdefault(name.split("/")[1], []).append(name)
     return {group: sorted(names) for group, names in sorted(groups.items())}
+
+
+def write_fused_vis(path: Path, offsets: np.ndarray, image_ids: np.ndarray) -> None:
+    """COLMAP's `fused.ply.vis`: uint64 point count, then per point a uint32 count and its uint32
+    image ids (the visibility of each point of the PLY beside it, in order)."""
+    counts = np.diff(offsets).astype(np.uint32)
+    with open(path, "wb") as handle:
+        handle.write(np.uint64(len(counts)).tobytes())
+        for index, count in enumerate(counts):
+            handle.write(count.tobytes())
+            handle.write(np.asarray(image_ids[offsets[index]:offsets[index + 1]], np.uint32).tobytes())
+
+
+def read_fused_vis(path: Path) -> list[np.ndarray]:
+    data = np.fromfile(path, np.uint32)
+    count, position, out = int(data[:2].view(np.uint64)[0]), 2, []
+    for _ in range(count):
+        n = int(data[position])
+        out.append(data[position + 1:position + 1 + n])
+        position += 1 + n
+    return out

@@ -29,7 +29,8 @@ from scipy.spatial import cKDTree
 from rdc.geometry.cloud_ops import to_open3d, voxel_subsample_index
 from rdc.geometry.delaunay_mesh import delaunay_graph_cut, rays_of
 from rdc.geometry.sim3 import Sim3
-from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
+from rdc.io.colmap import write_fused_vis
+from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud, write_ply
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.occlusion_mesh")
@@ -197,6 +198,9 @@ def run(ctx: Context) -> None:
     o3d.io.write_triangle_mesh(str(out / "splats.ply"), splat_mesh)
     np.savez_compressed(out / "visibility.npz", points=points.astype(np.float32), offsets=offsets, image_ids=ids,
                         known_ids=np.array(list(names)), known_names=np.array(list(names.values())))
+    if section["colmap_vis"]:
+        write_ply(out / "fused.ply", points)
+        write_fused_vis(out / "fused.ply.vis", offsets, ids)
     finite = distance[np.isfinite(distance)]
     hist, edges = np.histogram(np.clip(finite, 0, 10 * resolution), bins=20)
     report = {"method": section["method"], "resolution_m": resolution, **method_report,

@@ -14,7 +14,9 @@ chunks of bounded size. Frames render in `workers` processes; an interrupted run
 frames it had not written, and a sequence whose inputs did not change (a video added later) is kept.
 
 Writes `depth/<sequence>/<frame>.npy` (ground truth, float32) and
-`depth/<sequence>/occlusion/<frame>.npy` (float32), and depth/report.json.
+`depth/<sequence>/occlusion/<frame>.npy` (float32), with `confidence` also
+`depth/<sequence>/confidence/<frame>.npz` (`points`: visible cloud points per pixel, uint16;
+`boundary_distance_px`: distance to the nearest occlusion depth jump, float16), and depth/report.json.
 """
 
 from __future__ import annotations
@@ -77,10 +79,14 @@ class FrameRenderer:
         depth[~np.isfinite(depth) | ~finite] = 0.0
         return depth.reshape(camera.height, camera.width)
 
-    def ground_truth(self, camera: CameraModel, cam_from_world: np.ndarray, occlusion: np.ndarray) -> np.ndarray:
+    def ground_truth(self, camera: CameraModel, cam_from_world: np.ndarray, occlusion: np.ndarray,
+                     counts: np.ndarray | None = None) -> np.ndarray:
+        """Ground-truth depth; `counts` (H x W, zeros) receives the visible points per pixel."""
         depth = np.full(camera.width * camera.height, np.inf, np.float32)
         for _, flat, z in self._visible_parts(camera, cam_from_world, occlusion):
             np.minimum.at(depth, flat, z)
+            if counts is not None:
+                np.add.at(counts.reshape(-1), flat, 1)
         depth = depth.reshape(camera.height, camera.width)
         depth[self.boundary_mask(occlusion)] = np.inf
         depth[self.behind_visible_points(depth)] = np.inf
@@ -118,6 +124,16 @@ class FrameRenderer:
         nearest = cv2.erode(depth, np.ones((size, size), np.uint8), borderType=cv2.BORDER_REPLICATE)
         with np.errstate(invalid="ignore"):
             return np.isfinite(depth) & ((depth - nearest) > self.boundary_relative * nearest)
+
+    def boundary_distance_px(self, occlusion: np.ndarray) -> np.ndarray:
+        """Distance of every pixel to the nearest jump of the occlusion depth (a confidence cue)."""
+        import cv2
+
+        depth = np.where(occlusion > 0, occlusion, np.inf).astype(np.float32)
+        nearest = cv2.erode(depth, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        with np.errstate(invalid="ignore"):
+            jump = ((depth - nearest) > self.boundary_relative * nearest) | (np.isinf(depth) & np.isfinite(nearest))
+        return cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 3)
 
     def boundary_mask(self, occlusion: np.ndarray) -> np.ndarray:
         """Pixels on the far side of a jump of the occlusion depth (just behind a silhouette), where
@@ -184,9 +200,10 @@ def sequence_key(ctx: Context, sequence: str) -> str:
 _WORKER: dict = {}
 
 
-def _start_worker(blocks: PointBlocks, mesh_paths: list[str], options: tuple) -> None:
+def _start_worker(blocks: PointBlocks, mesh_paths: list[str], options: tuple, confidence: bool = False) -> None:
     meshes = [o3d.io.read_triangle_mesh(path) for path in mesh_paths]
     _WORKER["renderer"] = FrameRenderer(blocks, meshes, *options)
+    _WORKER["confidence"] = confidence
 
 
 def _render_frame(task) -> float:
@@ -194,7 +211,15 @@ def _render_frame(task) -> float:
     folder, name, camera, pose = task
     renderer = _WORKER["renderer"]
     occlusion = renderer.occlusion(camera, pose)
-    depth = renderer.ground_truth(camera, pose, occlusion)
+    counts = np.zeros((camera.height, camera.width), np.int32) if _WORKER.get("confidence") else None
+    depth = renderer.ground_truth(camera, pose, occlusion, counts)
+    if counts is not None:
+        target = folder / "confidence" / f"{name}.npz"
+        target.parent.mkdir(exist_ok=True)
+        partial = target.with_name(f".{target.stem}.partial.npz")
+        np.savez_compressed(partial, points=np.minimum(counts, 65535).astype(np.uint16),
+                            boundary_distance_px=renderer.boundary_distance_px(occlusion).astype(np.float16))
+        os.replace(partial, target)
     for target, array in ((folder / "occlusion" / f"{name}.npy", occlusion), (folder / f"{name}.npy", depth)):
         partial = target.with_name(f".{target.stem}.partial.npy")
         np.save(partial, array)
@@ -220,11 +245,12 @@ def plan(ctx: Context, scratch: Path, all_frames: list) -> tuple[dict, list]:
 def render_all(ctx: Context, tasks: list, blocks: PointBlocks, mesh_paths: list[str], options: tuple) -> None:
     workers = min(ctx.section["workers"] or os.cpu_count() or 1, max(len(tasks), 1))
     if workers > 1:
-        pool = multiprocessing.get_context("fork").Pool(workers, _start_worker, (blocks, mesh_paths, options))
+        pool = multiprocessing.get_context("fork").Pool(workers, _start_worker,
+                                                        (blocks, mesh_paths, options, ctx.section["confidence"]))
         with pool:
             list(ctx.progress(pool.imap_unordered(_render_frame, tasks), "rendering", total=len(tasks), unit="frame"))
     else:
-        _start_worker(blocks, mesh_paths, options)
+        _start_worker(blocks, mesh_paths, options, ctx.section["confidence"])
         for task in ctx.progress(tasks, "rendering", unit="frame"):
             _render_frame(task)
 
