@@ -73,7 +73,7 @@ def _cmd_config(args) -> int:
 def _cmd_synth(args) -> int:
     from rdc.synth.generate import generate
 
-    summary = generate(args.out, preset=args.preset, seed=args.seed)
+    summary = generate(args.out, preset=args.preset, seed=args.seed, gps=not args.no_gps)
     print(summary)
     return 0
 
@@ -180,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--out", required=True, help="folder to write the scene into")
     synth.add_argument("--preset", choices=("small", "medium"), default="small")
     synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--no-gps", action="store_true",
+                       help="no position in the metadata nor the photos, the scan in a random similarity")
     synth.set_defaults(func=_cmd_synth)
     return parser
 

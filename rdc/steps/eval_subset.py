@@ -35,8 +35,7 @@ def sequence_candidates(folder: Path, section: dict) -> tuple[pd.DataFrame, dict
     displacement, angle_deg = motion_in_camera(first_from_cam)
     fpv = flight_path_vectors(displacement, np.loadtxt(folder / "intrinsics.txt"))
     interpolated = set((folder / "interpolated.txt").read_text().split())
-    image_suffix = next((p.suffix for p in folder.glob(f"{names[0]}.*") if p.suffix != ".npy"), ".jpg") if names else ".jpg"
-    frames = pd.DataFrame({"frame": [f"{folder.name}/{n}{image_suffix}" for n in names],
+    frames = pd.DataFrame({"frame": [f"{folder.name}/{n}.jpg" for n in names],  # video frames are JPEG
                            "has_gt": [(folder / f"{n}.npy").is_file() for n in names],
                            "displacement_m": np.linalg.norm(displacement, axis=1), "rotation_deg": angle_deg,
                            "forward": displacement[:, 2] > 0, "fpv_x": fpv[:, 0], "fpv_y": fpv[:, 1],

@@ -135,13 +135,13 @@ def _photo_gps(seq: trajectories.Sequence, rng: np.random.Generator, noise: GpsN
 
 
 def render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: Path, truth_dir: Path,
-                     rng: np.random.Generator):
+                     rng: np.random.Generator, gps: bool = True):
     seq_dir = _write_truth(seq, truth_dir)
     writer = None
     if seq.kind == "photos":
         image_dir = input_dir / "Pictures" / seq.name
         image_dir.mkdir(parents=True, exist_ok=True)
-        gps = _photo_gps(seq, rng, GpsNoise())
+        photo_gps = _photo_gps(seq, rng, GpsNoise())
     else:
         video_path = input_dir / "Videos" / f"{seq.name}.mp4"
         video_path.parent.mkdir(parents=True, exist_ok=True)
@@ -152,7 +152,8 @@ def render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: P
         image, depth_m = renderer.render(seq.camera, pose)
         np.save(seq_dir / f"{name}.npy", depth_m)
         if writer is None:
-            Image.fromarray(image).save(image_dir / f"{name}.jpg", quality=95, exif=gps_exif(*gps[index]))
+            exif = gps_exif(*photo_gps[index]) if gps else Image.Exif()
+            Image.fromarray(image).save(image_dir / f"{name}.jpg", quality=95, exif=exif)
         else:
             writer.write_rgb(image)
     if writer is not None:
@@ -166,8 +167,19 @@ def _scene_yaml(preset: Preset) -> str:
             + yaml.safe_dump(config, sort_keys=False))
 
 
-def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_noise_m: float = 0.005) -> str:
-    """Generate a synthetic scene into `out_dir`; returns a one-paragraph summary."""
+def random_similarity(rng: np.random.Generator) -> np.ndarray:
+    """lidar_from_scene of a scene without GPS: any rotation, scale 0.2-5, tens of metres away."""
+    scale = float(np.exp(rng.uniform(np.log(0.2), np.log(5.0))))
+    matrix = rigid_matrix(Rotation.random(random_state=rng).as_matrix(), GEO_ORIGIN + rng.uniform(-50, 50, 3))
+    matrix[:3, :3] *= scale
+    return matrix
+
+
+def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_noise_m: float = 0.005,
+             gps: bool = True) -> str:
+    """Generate a synthetic scene into `out_dir`; returns a one-paragraph summary. Without `gps`, the
+    metadata and the photos hold no position and the scan is in a random similarity of the scene
+    (truth/lidar_from_scene.txt): only a global registration can relate them."""
     started = time.time()
     config = PRESETS[preset]
     rng = np.random.default_rng(seed)
@@ -182,18 +194,21 @@ def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_no
     o3d.io.write_triangle_mesh(str(truth_dir / "mesh.ply"), scene.to_open3d())
     sequences = sequences_for(config)
     for seq in sequences:
-        render_sequence(renderer, seq, input_dir, truth_dir, rng)
+        render_sequence(renderer, seq, input_dir, truth_dir, rng, gps)
         if seq.kind == "video":
             table = noisy_metadata(seq, rng, GpsNoise())
+            if not gps:
+                table = table[["frame", "time_us"]]
             table.to_csv(input_dir / "Videos" / f"{seq.name}_metadata.csv", index=False)
 
     points, colours = scan(renderer, config.lidar_points, lidar_noise_m, rng)
-    lidar_from_scene = rigid_matrix(np.eye(3), GEO_ORIGIN)
+    lidar_from_scene = rigid_matrix(np.eye(3), GEO_ORIGIN) if gps else random_similarity(rng)
     (input_dir / "Lidar").mkdir(parents=True, exist_ok=True)
-    write_las(input_dir / "Lidar" / "scan.las", points + GEO_ORIGIN, colours, crs_epsg=2154)
-    np.savetxt(truth_dir / "lidar_from_scene.txt", lidar_from_scene, fmt="%.9g")
+    scanned = points @ lidar_from_scene[:3, :3].T + lidar_from_scene[:3, 3]
+    write_las(input_dir / "Lidar" / "scan.las", scanned, colours, crs_epsg=2154)
+    np.savetxt(truth_dir / "lidar_from_scene.txt", lidar_from_scene, fmt="%.15g")
     geo = {"crs": CRS, "origin_m": GEO_ORIGIN.tolist(), "lidar_noise_m": lidar_noise_m,
-           "gps_noise": asdict(GpsNoise()), "preset": preset, "seed": seed,
+           "gps_noise": asdict(GpsNoise()) if gps else None, "preset": preset, "seed": seed,
            "poles": [list(p) for p in scene.poles]}
     (truth_dir / "geo.yaml").write_text(yaml.safe_dump(geo, sort_keys=False))
     (out_dir / "scene.yaml").write_text(_scene_yaml(config))
