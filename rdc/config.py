@@ -130,10 +130,12 @@ SCHEMA: dict[str, Any] = {
         "coverage_cell_m": _opt(2.0, float, "cell size of the unscanned-area warnings", min=0.01),
         "lidar_overlap_radius_m": _opt(0.5, float, "radius of the cloud-near-reconstruction overlap ratio",
                                        min=1e-3),
-        "global_voxels": _opt(40, int, "global search: the cloud's robust radius in voxels", min=5),
+        "global_cells": _opt(40, int, "global search: the cloud's robust top-view radius in cells", min=5),
         "global_scale_factors": _opt([0.5, 0.7, 1.0, 1.4, 2.0], list, "global search: scales tried around "
-                                     "the ratio of robust extents"),
-        "global_ransac_iterations": _opt(200000, int, "global search: RANSAC iterations per scale", min=100),
+                                     "the ratio of robust top-view extents"),
+        "global_yaw_step_deg": _opt(10.0, float, "global search: yaw step around the up direction", min=0.5,
+                                    max=90.0),
+        "global_candidates": _opt(5, int, "global search: best hypotheses refined by the ICP", min=1),
     },
     "occlusion_mesh": {
         "mesh_resolution_m": _opt(0.0, float, "cloud subsampling for the mesh (0: twice the median spacing)",

@@ -101,3 +101,42 @@ def test_manual_matrix_from_a_meshlab_project(tmp_path):
     (tmp_path / "short.txt").write_text("1 0 0 0 1 0")
     with pytest.raises(UserError, match="expected 16 numbers"):
         read_manual_matrix(tmp_path / "short.txt")
+
+
+@pytest.mark.parametrize("seed", [7])
+def test_global_registration_recovers_a_random_similarity(synth_small, synth_small_registered, seed, capsys):
+    """The model moved by a random similarity (any rotation, scale 0.2-5, tens of metres), as
+    without GPS: the global search + ICP must land where the GPS path did, and on the truth."""
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    from rdc.config import SCHEMA
+    from rdc.geometry.cloud_ops import to_open3d
+    from rdc.io.pointcloud import read_point_cloud
+    from rdc.steps.register_lidar import fine_registration, global_registration, model_points, up_from_cameras
+
+    ws = Path(synth_small_registered["workspace"])
+    rng = np.random.default_rng(seed)
+    moved = Sim3(float(np.exp(rng.uniform(np.log(0.2), np.log(5)))), Rotation.random(random_state=rng).as_matrix(),
+                 rng.uniform(-50, 50, 3))
+    reconstruction = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
+    original_points, _ = model_points(reconstruction)
+    reconstruction.transform(pycolmap.Sim3d(moved.scale, pycolmap.Rotation3d(moved.rotation), moved.translation))
+    source, _ = model_points(reconstruction)
+    cloud = to_open3d(read_point_cloud(ws / "lidar" / "cloud.ply").xyz)
+    spacing = json.loads((ws / "lidar" / "summary.json").read_text())["median_spacing_m"]
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(10 * spacing, 0.05), max_nn=30))
+    section = {key: option.default for key, option in SCHEMA["register_lidar"].items()}
+    init = global_registration(source, up_from_cameras(reconstruction, source), cloud, section, spacing)
+    found = Sim3.from_matrix(fine_registration(source, cloud, init, section, spacing)[0]).compose(moved)
+    truth, _ = true_lidar_from_model(synth_small, ws)
+    gps_path = Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
+    centroid = original_points.mean(axis=0)
+    for name, reference, bound_m, bound_deg in (("truth", truth, 0.02, 0.1), ("GPS path", gps_path, 0.002, 0.01)):
+        translation = np.linalg.norm(found.apply(centroid) - reference.apply(centroid))
+        rotation = np.degrees(Rotation.from_matrix(found.rotation @ reference.rotation.T).magnitude())
+        scale_error = abs(found.scale / reference.scale - 1)
+        with capsys.disabled():
+            print(f"\nglobal registration (moved by scale {moved.scale:.3f}) vs {name}: {translation * 1000:.2f} mm, "
+                  f"{rotation:.4f} deg, scale {scale_error:.4%}")
+        assert translation < bound_m and rotation < bound_deg and scale_error < 0.002

@@ -26,6 +26,7 @@ import open3d as o3d
 import pycolmap
 from scipy.spatial import cKDTree
 
+from rdc.errors import UserError
 from rdc.geometry.cloud_ops import to_open3d, voxel_subsample_index
 from rdc.geometry.delaunay_mesh import delaunay_graph_cut, rays_of
 from rdc.geometry.sim3 import Sim3
@@ -166,6 +167,9 @@ def mesh_input(ctx: Context, section, resolution):
 
 
 def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution):
+    if len(points) < 100:
+        raise UserError(f"only {len(points)} points to mesh (after subsampling at {resolution:.3g} m): "
+                        "lower occlusion_mesh.mesh_resolution_m, or check the cloud")
     ray_point, ray_end = rays_of(points, offsets, ids, centers, section["max_rays_per_point"])
     if section["unseen_ray_length"] > 0:
         unseen = np.flatnonzero(~seen)

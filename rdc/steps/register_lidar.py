@@ -1,8 +1,10 @@
 """register_lidar: the similarity taking the reconstruction into the point cloud's (metric) frame.
 
 The reconstruction's sparse points are aligned onto the cleaned cloud: from identity when the model
-is georegistered, else from a global search (candidate scales from robust extents, FPFH + RANSAC,
-each refined by ICP, the best kept). Then multi-scale ICP with scale (point-to-point with scaling,
+is georegistered, else from a global search: the model's up from its level cameras, the cloud's from
+its dominant plane, then yaw steps x scale factors with the horizontal shift from an FFT correlation
+of top-view occupancy in height bands; the best hypotheses are refined by the ICP with scale and
+the fittest kept. (FPFH + RANSAC, tried first, failed on sparse SfM points against a dense scan.) Then multi-scale ICP with scale (point-to-point with scaling,
 correspondence distance halving per scale), and a robust point-to-plane refinement at the finest.
 A manual matrix (`manual_matrix`: 4x4 text as CloudCompare writes it, or a MeshLab .mlp) replaces
 all of it; it maps the reconstruction (registration/reconstruction.ply) onto the cloud.
@@ -22,6 +24,7 @@ import numpy as np
 import open3d as o3d
 import pycolmap
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from rdc.errors import UserError
 from rdc.geometry.cloud_ops import median_spacing, point_to_plane_icp_with_scale, to_open3d
@@ -125,42 +128,120 @@ def robust_radius(xyz: np.ndarray) -> float:
     return float(np.quantile(np.linalg.norm(xyz - np.median(xyz, axis=0), axis=1), 0.9))
 
 
-def _fpfh(cloud: o3d.geometry.PointCloud, voxel: float):
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-    return reg.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+HEIGHT_BANDS = 6
 
 
-def global_registration(source_xyz: np.ndarray, target_xyz: np.ndarray, section: dict) -> np.ndarray:
-    """No GPS: search scale, rotation and translation (FPFH + RANSAC per candidate scale + ICP)."""
-    base_scale = robust_radius(target_xyz) / max(robust_radius(source_xyz), 1e-12)
-    voxel = robust_radius(target_xyz) / section["global_voxels"]
-    target = to_open3d(target_xyz).voxel_down_sample(voxel)
-    target_features = _fpfh(target, voxel)
-    best, best_score = None, -np.inf
-    source_center = np.median(source_xyz, axis=0)
-    for factor in section["global_scale_factors"]:
-        scale = base_scale * factor
-        pre = Sim3(scale, np.eye(3), -scale * source_center + np.median(target_xyz, axis=0))
-        source = to_open3d(pre.apply(source_xyz)).voxel_down_sample(voxel)
-        if len(source.points) < 10:
-            continue
-        features = _fpfh(source, voxel)
-        ransac = reg.registration_ransac_based_on_feature_matching(
-            source, target, features, target_features, True, 1.5 * voxel,
-            reg.TransformationEstimationPointToPoint(True), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-            reg.RANSACConvergenceCriteria(section["global_ransac_iterations"], 0.999))
-        if not np.isfinite(ransac.transformation).all() or np.linalg.det(ransac.transformation[:3, :3]) <= 1e-9:
-            continue  # RANSAC can return a degenerate (zero-scale) estimate
-        refined = _icp(source, target, 1.5 * voxel, ransac.transformation, True, 50)
-        if np.linalg.det(np.asarray(refined.transformation)[:3, :3]) <= 1e-9:
-            continue
-        score = refined.fitness - refined.inlier_rmse / voxel
-        log.info(f"global search: scale x{factor:g}: fitness {refined.fitness:.3f}, rmse {refined.inlier_rmse:.3g}")
-        if score > best_score:
-            best_score, best = score, np.asarray(refined.transformation) @ pre.matrix()
-    if best is None:
+def up_from_cameras(reconstruction: pycolmap.Reconstruction, points_xyz: np.ndarray) -> np.ndarray:
+    """The model's up direction: photos and video frames are taken level, so every camera's x axis
+    is horizontal; up is the direction orthogonal to all of them, on the cameras' side of the points."""
+    images = [reconstruction.image(i) for i in reconstruction.reg_image_ids()]
+    x_axes = np.array([image.cam_from_world().rotation.matrix()[0] for image in images])
+    centers = np.array([image.projection_center() for image in images])
+    up = np.linalg.svd(x_axes)[2][-1]
+    return up if np.median((centers - np.median(points_xyz, axis=0)) @ up) > 0 else -up
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a onto unit vector b."""
+    axis, cosine = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(axis) < 1e-12:
+        return np.eye(3) if cosine > 0 else Rotation.from_rotvec(np.pi * _horizontal_basis(a)[0]).as_matrix()
+    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + cross + cross @ cross / (1 + cosine)
+
+
+def _horizontal_basis(up: np.ndarray) -> np.ndarray:
+    first = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
+    first /= np.linalg.norm(first)
+    return np.stack([first, np.cross(up, first), up])
+
+
+def _occupancy(plane_xy, height, cell, origin, shape, bottom, band) -> np.ndarray:
+    """Top-view occupancy in height bands above the lowest points: (bands, rows, cols)."""
+    ij = np.floor((plane_xy - origin) / cell).astype(int)
+    level = np.floor((height - bottom) / band).astype(int)
+    ok = (ij >= 0).all(1) & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1]) & (level >= 0) & (level < HEIGHT_BANDS)
+    grid = np.zeros((HEIGHT_BANDS,) + shape)
+    grid[level[ok], ij[ok, 0], ij[ok, 1]] = 1.0
+    return grid
+
+
+def _radius(xy: np.ndarray) -> float:
+    return float(np.quantile(np.linalg.norm(xy - np.median(xy, axis=0), axis=1), 0.9))
+
+
+def global_candidates(source_xyz, source_up, target_xyz, section) -> list[tuple[float, np.ndarray]]:
+    """(score, target_from_source) hypotheses, best first. The cloud's up is its dominant plane's
+    normal (either sign); the model is turned up onto it, then for each yaw step and scale factor
+    (around the ratio of the top-view extents) the horizontal shift comes from the FFT
+    cross-correlation of top-view occupancy maps in height bands; the score is their normalized
+    correlation."""
+    target = to_open3d(target_xyz).voxel_down_sample(_radius(target_xyz[:, :2]) / 200)
+    o3d.utility.random.seed(0)
+    plane, _ = target.segment_plane(_radius(target_xyz[:, :2]) / 100, 3, 1000)
+    target_xyz = np.asarray(target.points)
+    candidates = []
+    for sign in (1.0, -1.0):
+        up = sign * np.asarray(plane[:3]) / np.linalg.norm(plane[:3])
+        basis = _horizontal_basis(up)  # rows: two horizontal axes, up
+        level_source = source_xyz @ _rotation_between(source_up, up).T
+        local_target = target_xyz @ basis.T
+        cell = _radius(local_target[:, :2]) / section["global_cells"]
+        origin = local_target[:, :2].min(axis=0) - 20 * cell
+        shape = tuple(int(n) for n in np.ceil((local_target[:, :2].max(axis=0) - origin) / cell) + 20)
+        bottom = np.quantile(local_target[:, 2], 0.02)
+        band = (np.quantile(local_target[:, 2], 0.98) - bottom) / HEIGHT_BANDS
+        grid = _occupancy(local_target[:, :2], local_target[:, 2], cell, origin, shape, bottom, band)
+        padded = (2 * shape[0], 2 * shape[1])
+        target_fft = np.fft.rfft2(grid, s=padded)
+        base_scale = _radius(local_target[:, :2]) / _radius((level_source @ basis.T)[:, :2])
+        center = origin + np.array(shape) * cell / 2
+        for factor in section["global_scale_factors"]:
+            for yaw in np.radians(np.arange(0, 360, section["global_yaw_step_deg"])):
+                linear = base_scale * factor * Rotation.from_rotvec(up * yaw).as_matrix() @ _rotation_between(source_up, up)
+                local = (source_xyz @ linear.T) @ basis.T
+                offset_xy = center - np.median(local[:, :2], axis=0)
+                source_bottom = np.quantile(local[:, 2], 0.02)
+                model = _occupancy(local[:, :2] + offset_xy, local[:, 2], cell, origin, shape, source_bottom, band)
+                if not model.any():
+                    continue
+                correlation = np.fft.irfft2((target_fft * np.conj(np.fft.rfft2(model, s=padded))).sum(axis=0), s=padded)
+                peak = np.unravel_index(np.argmax(correlation), correlation.shape)
+                shift = np.array([p if p < n else p - 2 * n for p, n in zip(peak, shape)]) * cell
+                score = correlation[peak] / np.sqrt(model.sum() * grid.sum())
+                translation = basis.T @ np.array([*(offset_xy + shift), bottom - source_bottom])
+                candidates.append((float(score), Sim3(1.0, np.eye(3), translation).matrix() @ _linear_matrix(linear)))
+    return sorted(candidates, key=lambda c: -c[0])
+
+
+def _linear_matrix(linear: np.ndarray) -> np.ndarray:
+    matrix = np.eye(4)
+    matrix[:3, :3] = linear
+    return matrix
+
+
+def global_registration(source_xyz: np.ndarray, source_up: np.ndarray, target: o3d.geometry.PointCloud,
+                        section: dict, spacing: float) -> np.ndarray:
+    """No GPS: the best of the top global hypotheses once each is refined by the ICP with scale."""
+    candidates = global_candidates(source_xyz, source_up, np.asarray(target.points), section)
+    if not candidates:
         raise UserError("the global registration found no candidate: the reconstruction has too few points")
+    best, best_fitness = None, -1.0
+    for score, init in candidates[:section["global_candidates"]]:
+        try:
+            transform, details = fine_registration(source_xyz, target, init, section, spacing)
+        except UserError:
+            continue  # this hypothesis lost the overlap
+        initial_scale, scale = Sim3.from_matrix(init).scale, Sim3.from_matrix(transform).scale
+        fitness = details["icp"][-1]["fitness"]
+        log.info(f"global hypothesis (correlation {score:.3f}): ICP fitness {fitness:.3f}, scale {scale:.4g}")
+        if abs(np.log(scale / initial_scale)) > np.log(2):
+            continue  # the ICP collapsed or blew the model up
+        if fitness > best_fitness:
+            best, best_fitness = transform, fitness
+    if best is None:
+        raise UserError("the global registration failed: no hypothesis survived the ICP; give "
+                        "register_lidar.manual_matrix (see registration/aligned.mlp)")
     return best
 
 
@@ -247,7 +328,11 @@ def run(ctx: Context) -> None:
         report["method"] = "manual"
         log.info(f"manual registration from {section['manual_matrix']}")
     else:
-        init = np.eye(4) if georegistered else global_registration(source_xyz, cloud.xyz, section)
+        if georegistered:
+            init = np.eye(4)
+        else:
+            log.info("no georegistration: searching the registration globally")
+            init = global_registration(source_xyz, up_from_cameras(reconstruction, source_xyz), target, section, spacing)
         report["method"] = "icp_from_gps" if georegistered else "global"
         transform, details = fine_registration(source_xyz, target, init, section, spacing)
         report.update(details)
