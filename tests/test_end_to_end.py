@@ -84,3 +84,26 @@ def test_demo_meets_the_ground_truth_thresholds(tmp_path):
     assert localized / frames >= 0.98
     for name in ("demo_report.md", "report/summary.md", "report/log_ratio.png", "report/error_vs_fpv.png"):
         assert (out / name).stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_without_gps_the_global_registration_leads_to_ground_truth_as_good(tmp_path, capsys):
+    """`rdc synth --no-gps`: no position anywhere, the scan in a random similarity of the scene."""
+    from rdc.eval.truth import compare_depth
+    from rdc.geometry.sim3 import Sim3
+    from rdc.synth.generate import generate
+
+    generate(tmp_path, preset="small", seed=3, gps=False)
+    Pipeline(load_config(tmp_path / "scene.yaml")).run()
+    assert json.loads((tmp_path / "workspace" / "registration" / "report.json").read_text())["method"] == "global"
+    scan_scale = Sim3.from_matrix(np.loadtxt(tmp_path / "truth" / "lidar_from_scene.txt")).scale
+    totals = {"gt": 0, "pixels": 0, "compared": 0, "within_1pct": 0, "ghost": 0}
+    for produced in sorted((tmp_path / "workspace" / "depth").glob("*/*.npy")):
+        true = np.load(tmp_path / "truth" / produced.parent.name / produced.name)
+        for key, value in compare_depth(np.load(produced) / scan_scale, true).items():  # scan units -> scene
+            totals[key] += value
+    within = totals["within_1pct"] / totals["compared"]
+    with capsys.disabled():
+        print(f"\nno GPS (scan scale {scan_scale:.3f}): GT on {totals['gt'] / totals['pixels']:.1%} of pixels, "
+              f"{within:.2%} within 1 %, ghosts {totals['ghost'] / totals['gt']:.3%}")
+    assert within >= 0.995
