@@ -43,6 +43,28 @@ def _face_exit(points, simplices, tet, j, x0, x1, x2, d0, d1, d2):
     return (nx * (ax - x0) + ny * (ay - x1) + nz * (az - x2)) / speed
 
 
+@numba.njit(cache=True, inline="always")
+def _exit(points, simplices, tet, entry, x0, x1, x2, d0, d1, d2):
+    """(t, face) of the first face the ray x + t d leaves `tet` through, the entry face excluded;
+    face -1 when none."""
+    best_t, best_j = np.inf, -1
+    for j in range(4):
+        if j != entry:
+            t = _face_exit(points, simplices, tet, j, x0, x1, x2, d0, d1, d2)
+            if t < best_t:
+                best_t, best_j = t, j
+    return best_t, best_j
+
+
+@numba.njit(cache=True, inline="always")
+def _face_towards(neighbors, tet, other):
+    """The face of `tet` shared with `other` (-1 if they are not neighbours)."""
+    for k in range(4):
+        if neighbors[tet, k] == other:
+            return k
+    return -1
+
+
 @numba.njit(cache=True)
 def _locate(points, simplices, neighbors, tet, q0, q1, q2, max_steps):
     """The tetrahedron containing q, walking from `tet` along the segment from its centroid to q;
@@ -59,12 +81,7 @@ def _locate(points, simplices, neighbors, tet, q0, q1, q2, max_steps):
     d0, d1, d2 = d0 / remaining, d1 / remaining, d2 / remaining
     entry = -1
     for _ in range(max_steps):
-        best_t, best_j = np.inf, -1
-        for j in range(4):
-            if j != entry:
-                t = _face_exit(points, simplices, tet, j, x0, x1, x2, d0, d1, d2)
-                if t < best_t:
-                    best_t, best_j = t, j
+        best_t, best_j = _exit(points, simplices, tet, entry, x0, x1, x2, d0, d1, d2)
         if best_j < 0 or best_t >= remaining:
             return tet
         best_t = max(best_t, 0.0)
@@ -73,10 +90,7 @@ def _locate(points, simplices, neighbors, tet, q0, q1, q2, max_steps):
             return -1
         x0, x1, x2 = x0 + best_t * d0, x1 + best_t * d1, x2 + best_t * d2
         remaining -= best_t
-        entry = -1
-        for k in range(4):
-            if neighbors[neighbour, k] == tet:
-                entry = k
+        entry = _face_towards(neighbors, neighbour, tet)
         tet = neighbour
     return tet
 
@@ -113,12 +127,7 @@ def _walk(points, simplices, neighbors, vertex_tets, ray_point, targets, offset,
         remaining = length - offset
         entry = -1
         for _ in range(max_steps):
-            best_t, best_j = np.inf, -1
-            for j in range(4):
-                if j != entry:
-                    t = _face_exit(points, simplices, tet, j, x0, x1, x2, d0, d1, d2)
-                    if t < best_t:
-                        best_t, best_j = t, j
+            best_t, best_j = _exit(points, simplices, tet, entry, x0, x1, x2, d0, d1, d2)
             if best_j < 0:
                 lost += 1
                 break
@@ -133,10 +142,7 @@ def _walk(points, simplices, neighbors, vertex_tets, ray_point, targets, offset,
             facet_cap[tet, best_j] += weight
             x0, x1, x2 = x0 + best_t * d0, x1 + best_t * d1, x2 + best_t * d2
             remaining -= best_t
-            entry = -1
-            for k in range(4):
-                if neighbors[neighbour, k] == tet:
-                    entry = k
+            entry = _face_towards(neighbors, neighbour, tet)
             tet = neighbour
         else:
             lost += 1
@@ -173,9 +179,7 @@ def _facet_pairs(neighbors):
         for j in range(4):
             u = neighbors[t, j]
             if u > t:
-                for k in range(4):
-                    if neighbors[u, k] == t:
-                        out[i] = (t, j, u, k)
+                out[i] = (t, j, u, _face_towards(neighbors, u, t))
                 i += 1
     return out
 

@@ -172,13 +172,13 @@ def _frames(reconstruction, lidar_from_model: Sim3, prefix: str | None):
     return sorted(frames, key=lambda f: f[0])
 
 
-def seen_by_enough_frames(ctx, blocks: PointBlocks, mesh_paths, options, lidar_from_model, min_views: int):
+def seen_by_enough_frames(ctx, blocks: PointBlocks, mesh_paths, options, all_frames: list, min_views: int):
     """The cloud without the points fewer than `min_views` frames see unoccluded: a point only one
     frame sees is often one seen through a gap of the occlusion geometry."""
     _start_worker(blocks, mesh_paths, options)
     renderer = _WORKER["renderer"]
     counts = np.zeros(len(blocks.xyz), np.uint16)
-    frames = [frame for _, sequence_frames in sequences(ctx, lidar_from_model) for frame in sequence_frames]
+    frames = [frame for _, sequence_frames in all_frames for frame in sequence_frames]
     for _, camera, pose in ctx.progress(frames, "counting the frames that see each point", unit="frame"):
         seen = renderer.visible_point_indices(camera, pose, renderer.occlusion(camera, pose))
         counts[seen] = np.minimum(counts[seen].astype(np.int64) + 1, 65535)
@@ -272,7 +272,7 @@ def run(ctx: Context) -> None:
         options = (section["occlusion_depth_threshold_m"], section["without_occluder"] == "keep",
                    section["boundary_mask_px"], section["boundary_relative_depth"])
         if section["min_views"] > 1:
-            blocks = seen_by_enough_frames(ctx, blocks, mesh_paths, options, lidar_from_model, section["min_views"])
+            blocks = seen_by_enough_frames(ctx, blocks, mesh_paths, options, all_frames, section["min_views"])
         render_all(ctx, tasks, blocks, mesh_paths, options)
     out = ctx.output("depth", directory=True)
     report = {}
