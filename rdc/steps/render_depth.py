@@ -206,7 +206,7 @@ def _start_worker(blocks: PointBlocks, mesh_paths: list[str], options: tuple, co
     _WORKER["confidence"] = confidence
 
 
-def _render_frame(task) -> float:
+def _render_frame(task) -> None:
     """Render one frame into the resume folder (atomic renames: a killed run leaves no torn file)."""
     folder, name, camera, pose = task
     renderer = _WORKER["renderer"]
@@ -224,7 +224,6 @@ def _render_frame(task) -> float:
         partial = target.with_name(f".{target.stem}.partial.npy")
         np.save(partial, array)
         os.replace(partial, target)
-    return float(np.isfinite(depth).mean())
 
 
 def plan(ctx: Context, scratch: Path, all_frames: list) -> tuple[dict, list]:
