@@ -6,11 +6,20 @@ import subprocess
 import sys
 
 import numpy as np
+import pycolmap
 import pytest
 
 from rdc.config import load_config
+from rdc.eval.poses import pose_errors
+from rdc.io.colmap import model_poses
 from rdc.io.poses import read_poses_txt
 from rdc.pipeline import Pipeline
+
+
+def _truth(root, video, renamed_to=None):
+    names = (root / "truth" / video / "frames.txt").read_text().split()
+    poses = read_poses_txt(root / "truth" / video / "cam_from_world.txt")
+    return {f"videos/{renamed_to or video}/frames/{n}.jpg": p for n, p in zip(names, poses)}
 
 
 @pytest.fixture(scope="module")
@@ -33,15 +42,35 @@ def test_a_video_added_later_is_localized_and_rendered_without_redoing_the_sfm(s
     assert not {"sample_frames", "sfm", "georegister", "register_lidar", "occlusion_mesh"} & set(ran)
     assert {"prepare_videos", "localize_videos", "render_depth", "export"} <= set(ran)
     assert kept_file.stat().st_ino == inode_before  # the old video's localization kept, not redone
-    # the added video is the pass flight again: the same poses, localized on their own
-    again = read_poses_txt(scene_copy / "output" / "flight_again" / "poses.txt")
-    first = read_poses_txt(scene_copy / "output" / "flight_pass" / "poses.txt")
-    valid = np.isfinite(again).all(axis=(1, 2)) & np.isfinite(first).all(axis=(1, 2))
-    assert valid.mean() > 0.95
-    difference = np.median(np.linalg.norm(again[valid, :, 3] - first[valid, :, 3], axis=1))
+    # the added video is the pass flight again: judged against the truth, in the frame the Sim3 of the
+    # first two videos onto the truth defines (so it must land in the same frame, not just be smooth)
+    truth = {**_truth(scene_copy, "flight_orbit"), **_truth(scene_copy, "flight_pass")}
+    truth.update(_truth(scene_copy, "flight_pass", renamed_to="flight_again"))
+    estimated = {}
+    for video in ("flight_orbit", "flight_pass", "flight_again"):
+        estimated.update(model_poses(pycolmap.Reconstruction(str(ws / "trajectories" / video / "model"))))
+    first = pose_errors({n: p for n, p in estimated.items() if "flight_again" not in n}, truth)
+    again = pose_errors({n: p for n, p in estimated.items() if "flight_again" in n}, truth, alignment=first["sim3"])
     with capsys.disabled():
-        print(f"\nadded video: reran {', '.join(ran)}; its poses vs the same video's: median {difference * 1000:.2f} mm")
-    assert difference < 0.01
+        print(f"\nadded video: reran {', '.join(ran)}; {len(again['names'])} frames, vs truth median "
+              f"{again['median_center_error_m'] * 1000:.2f} mm, {again['median_rotation_error_deg']:.3f} deg "
+              f"(first videos {first['median_center_error_m'] * 1000:.2f} mm, "
+              f"{first['median_rotation_error_deg']:.3f} deg)")
+    assert len(again["names"]) >= 0.98 * 60
+    assert again["median_center_error_m"] < 0.01  # the bound of the first videos' localization test
+    # the video's own camera is refined from its own frames and its principal point trades with the
+    # rotation (1 px = 0.12 deg at 480 px focal): the images stay explained, so the depth is judged too
+    assert again["median_rotation_error_deg"] < 0.2
+    ratios = []
+    for produced in sorted((ws / "depth" / "flight_again").glob("*.npy")):
+        depth, true = np.load(produced), np.load(scene_copy / "truth" / "flight_pass" / produced.name)
+        both = np.isfinite(depth) & np.isfinite(true)
+        ratios.append(depth[both] / true[both])
+    ratios = np.concatenate(ratios)
+    within = float(np.mean(np.abs(ratios - 1) < 0.01))
+    with capsys.disabled():
+        print(f"its ground truth: {within:.3%} of {len(ratios)} pixels within 1 % of the true depth")
+    assert within >= 0.995  # the rendering test's bound
     assert len(list((ws / "depth" / "flight_again").glob("*.npy"))) == 60
     assert len(list((scene_copy / "output" / "flight_again").glob("*.npy"))) == 60
 
