@@ -95,16 +95,19 @@ def run_demo(out: Path, seed: int = 3) -> dict:
 
 def demo_markdown(result: dict) -> str:
     lines = ["# rdc demo: produced ground truth against the synthetic truth", "",
-             "| sequence | frames | pixels with GT | GT within 1 % | ghost pixels | localized | centre error | rotation error |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| sequence | frames | pixels with GT | GT within 1 % | ghost pixels | GT over empty truth | localized | centre error "
+             "| rotation error |", "|---|---|---|---|---|---|---|---|---|"]
     for sequence, entry in result["ground_truth"].items():
         pose = result["poses"].get(sequence)
         localized = f"{pose['localized']}/{pose['frames']}" if pose else "-"
         center = f"{pose['median_center_error_mm']:.1f} mm" if pose else "-"
         rotation = f"{pose['median_rotation_error_deg']:.3f} deg" if pose else "-"
         lines.append(f"| {sequence} | {entry['frames']} | {entry['gt_share']:.2%} | {entry['within_1pct_share']:.2%} | "
-                     f"{entry['ghost_share']:.3%} | {localized} | {center} | {rotation} |")
-    lines += ["", "Pose errors: median, after a Sim3 alignment of poses.txt to the true trajectory.", "",
+                     f"{entry['ghost_share']:.3%} | {entry['over_empty_share']:.3%} | {localized} | {center} | "
+                     f"{rotation} |")
+    lines += ["", "Ghost pixels: GT more than 5 % behind the true surface. GT over empty truth: GT where the "
+              "pixel centre's ray misses every true surface (silhouettes against the sky).",
+              "Pose errors: median, after a Sim3 alignment of poses.txt to the true trajectory.", "",
               "## Reference predictors (`report/summary.md` has every metric and the plots)", "",
               "| predictor | MAE (m) | MRE | P_1.25 | abs_rel | a1 |", "|---|---|---|---|---|---|"]
     for name, metrics in result["evaluation"].items():

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from collections import Counter
 import subprocess
 import sys
 
@@ -106,8 +107,9 @@ def test_demo_meets_the_ground_truth_thresholds(tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-3000:]
     report = json.loads((out / "demo_report.json").read_text())
-    overall = report["ground_truth"]["all"]
-    assert overall["within_1pct_share"] >= 0.995 and overall["ghost_share"] < 0.001
+    for entry in report["ground_truth"].values():  # flight_pass: the distorted camera
+        assert entry["within_1pct_share"] >= 0.995 and entry["ghost_share"] < 0.001
+    assert report["ground_truth"]["all"]["over_empty_share"] < 0.003
     localized = sum(p["localized"] for p in report["poses"].values())
     frames = sum(p["frames"] for p in report["poses"].values())
     assert localized / frames >= 0.98
@@ -126,11 +128,10 @@ def test_without_gps_the_global_registration_leads_to_ground_truth_as_good(tmp_p
     Pipeline(load_config(tmp_path / "scene.yaml")).run()
     assert json.loads((tmp_path / "workspace" / "registration" / "report.json").read_text())["method"] == "global"
     scan_scale = Sim3.from_matrix(np.loadtxt(tmp_path / "truth" / "lidar_from_scene.txt")).scale
-    totals = {"gt": 0, "pixels": 0, "compared": 0, "within_1pct": 0, "ghost": 0}
+    totals = Counter()
     for produced in sorted((tmp_path / "workspace" / "depth").glob("*/*.npy")):
         true = np.load(tmp_path / "truth" / produced.parent.name / produced.name)
-        for key, value in compare_depth(np.load(produced) / scan_scale, true).items():  # scan units -> scene
-            totals[key] += value
+        totals.update(compare_depth(np.load(produced) / scan_scale, true))  # scan units -> scene
     within = totals["within_1pct"] / totals["compared"]
     with capsys.disabled():
         print(f"\nno GPS (scan scale {scan_scale:.3f}): GT on {totals['gt'] / totals['pixels']:.1%} of pixels, "

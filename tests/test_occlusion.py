@@ -95,17 +95,18 @@ def test_thin_poles_are_covered_by_splats(synth_small, synth_small_rendered):
 def test_pipeline_ground_truth_against_the_truth(synth_small, synth_small_rendered, capsys):
     ws = Path(synth_small_rendered["workspace"])
     totals = compare_folders(ws / "depth", synth_small / "truth")
-    overall = totals["all"]
     with capsys.disabled():
         for name, entry in totals.items():
             print(f"\n{name}: {entry['frames']} frames, GT on {entry['gt_share']:.1%} of pixels, "
-                  f"{entry['within_1pct_share']:.2%} within 1 %, ghosts {entry['ghost_share']:.2%}", end="")
+                  f"{entry['within_1pct_share']:.2%} within 1 %, ghosts {entry['ghost_share']:.3%}, "
+                  f"over empty truth {entry['over_empty_share']:.3%}", end="")
         print()
-    assert overall["frames"] == 148
-    # Issue 7 asks >= 99.5 % and < 0.1 %: the renderer meets it on exact geometry (test_render.py);
-    # the pipeline with the Delaunay mesh: 99.57 % within 1 %, 0.30 % ghosts on this scene (another
-    # seed: 99.2 %, 0.6 %; Poisson there: 98.9 %, 0.85 %).
-    assert overall["within_1pct_share"] > 0.99 and overall["ghost_share"] < 0.008
+    assert totals["all"]["frames"] == 148
+    for entry in totals.values():  # issue 7's bounds, the distorted camera (flight_pass) included
+        assert entry["within_1pct_share"] >= 0.995 and entry["ghost_share"] < 0.001
+    # GT over empty truth: a silhouette point against the sky rounded to the pixel just outside it
+    # where the mesh reaches past the true silhouette (measured: 95-98 % within 1 px of it)
+    assert totals["all"]["over_empty_share"] < 0.003
 
 
 def test_graph_cut_closes_a_seen_box_and_keeps_free_space_free():

@@ -1,6 +1,7 @@
 """The depth renderer itself, fed the exact truth (mesh, poses, cameras): what it loses is its own."""
 
 import tempfile
+from collections import Counter
 from pathlib import Path
 
 import laspy
@@ -29,7 +30,7 @@ def test_ground_truth_from_exact_inputs(synth_small, exact_renderer, sequence, c
     names = (seq / "frames.txt").read_text().split()
     poses = read_poses_txt(seq / "cam_from_world.txt")
     camera = read_camera_yaml(seq / "camera.yaml")
-    totals = {"pixels": 0, "gt": 0, "compared": 0, "within_1pct": 0, "ghost": 0}
+    totals = Counter()
     for index in range(0, len(names), 6):
         true_depth = np.load(seq / f"{names[index]}.npy")
         occlusion = exact_renderer.occlusion(camera, poses[index])
@@ -37,13 +38,13 @@ def test_ground_truth_from_exact_inputs(synth_small, exact_renderer, sequence, c
         # open3d intersects in float32: grazing rays are off by up to ~1e-4 of the depth
         assert (np.abs(occlusion[hit] - true_depth[hit]) / true_depth[hit]).max() < 5e-4
         depth = exact_renderer.ground_truth(camera, poses[index], occlusion)
-        for key, value in compare_depth(depth, true_depth).items():
-            totals[key] += value
+        totals.update(compare_depth(depth, true_depth))
     within, ghost = totals["within_1pct"] / totals["compared"], totals["ghost"] / totals["gt"]
+    over_empty = totals["over_empty"] / totals["gt"]
     with capsys.disabled():
         print(f"\n{sequence}: {totals['gt'] / totals['pixels']:.1%} of pixels with GT, {within:.3%} within 1 %, "
-              f"{ghost:.3%} ghosts")
-    assert within >= 0.995 and ghost < 0.001
+              f"{ghost:.3%} ghosts, {over_empty:.3%} over empty truth")
+    assert within >= 0.995 and ghost < 0.001 and over_empty < 0.001
 
 
 def test_frustum_culling_never_drops_a_point_of_the_view():
