@@ -106,7 +106,7 @@ def demo_markdown(result: dict) -> str:
                      f"{entry['ghost_share']:.3%} | {entry['over_empty_share']:.3%} | {localized} | {center} | "
                      f"{rotation} |")
     lines += ["", "Ghost pixels: GT more than 5 % behind the true surface. GT over empty truth: GT where the "
-              "pixel centre's ray misses every true surface (silhouettes against the sky).",
+              "pixel centre's ray misses every true surface (silhouettes against the sky).", "",
               "Pose errors: median, after a Sim3 alignment of poses.txt to the true trajectory.", "",
               "## Reference predictors (`report/summary.md` has every metric and the plots)", "",
               "| predictor | MAE (m) | MRE | P_1.25 | abs_rel | a1 |", "|---|---|---|---|---|---|"]
