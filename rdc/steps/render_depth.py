@@ -27,16 +27,17 @@ import multiprocessing
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
 import pycolmap
 
+from rdc.config import section_hash
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.frustum import PointBlocks, points_in_view, unoccluded
 from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import model_poses, photo_groups
 from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
-from rdc.config import section_hash
 from rdc.step import Context, Step, unit_key
 from rdc.workspace import content_digest
 
@@ -118,21 +119,13 @@ class FrameRenderer:
         between the mesh's edge and the object's last scanned points, where the background shows."""
         if self.boundary_px <= 0:
             return np.zeros(depth.shape, bool)
-        import cv2
-
-        size = 2 * self.boundary_px + 1
-        nearest = cv2.erode(depth, np.ones((size, size), np.uint8), borderType=cv2.BORDER_REPLICATE)
-        with np.errstate(invalid="ignore"):
-            return np.isfinite(depth) & ((depth - nearest) > self.boundary_relative * nearest)
+        return np.isfinite(depth) & _behind_neighbours(depth, self.boundary_px, self.boundary_relative)[0]
 
     def boundary_distance_px(self, occlusion: np.ndarray) -> np.ndarray:
         """Distance of every pixel to the nearest jump of the occlusion depth (a confidence cue)."""
-        import cv2
-
-        depth = np.where(occlusion > 0, occlusion, np.inf).astype(np.float32)
-        nearest = cv2.erode(depth, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
-        with np.errstate(invalid="ignore"):
-            jump = ((depth - nearest) > self.boundary_relative * nearest) | (np.isinf(depth) & np.isfinite(nearest))
+        depth = _occlusion_depth(occlusion)
+        behind, nearest = _behind_neighbours(depth, 1, self.boundary_relative)
+        jump = behind | (np.isinf(depth) & np.isfinite(nearest))
         return cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 3)
 
     def boundary_mask(self, occlusion: np.ndarray) -> np.ndarray:
@@ -142,14 +135,22 @@ class FrameRenderer:
         its ground truth."""
         if self.boundary_px <= 0:
             return np.zeros(occlusion.shape, bool)
-        import cv2
+        return _behind_neighbours(_occlusion_depth(occlusion), self.boundary_px, self.boundary_relative)[0]
 
-        size = 2 * self.boundary_px + 1
-        kernel = np.ones((size, size), np.uint8)
-        depth = np.where(occlusion > 0, occlusion, np.inf).astype(np.float32)
-        nearest = cv2.erode(depth, kernel, borderType=cv2.BORDER_REPLICATE)
-        with np.errstate(invalid="ignore"):
-            return (depth - nearest) > self.boundary_relative * nearest
+
+def _occlusion_depth(occlusion: np.ndarray) -> np.ndarray:
+    """The occlusion depth with inf where no geometry was hit (0 in the maps)."""
+    return np.where(occlusion > 0, occlusion, np.inf).astype(np.float32)
+
+
+def _behind_neighbours(depth: np.ndarray, radius_px: int, relative: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels more than `relative` farther than the nearest depth within `radius_px` (a square
+    window), and that nearest depth."""
+    size = 2 * radius_px + 1
+    nearest = cv2.erode(depth, np.ones((size, size), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    with np.errstate(invalid="ignore"):
+        return (depth - nearest) > relative * nearest, nearest
+
 
 def sequences(ctx: Context, lidar_from_model: Sim3):
     """(sequence, [(frame name, camera, cam_from_world in the cloud frame)]) for videos and photos."""
@@ -172,15 +173,21 @@ def _frames(reconstruction, lidar_from_model: Sim3, prefix: str | None):
     return sorted(frames, key=lambda f: f[0])
 
 
-def seen_by_enough_frames(ctx, blocks: PointBlocks, mesh_paths, options, all_frames: list, min_views: int):
+def seen_by_enough_frames(ctx, blocks: PointBlocks, mesh_paths, options, all_frames: list, min_views: int,
+                          tasks: list):
     """The cloud without the points fewer than `min_views` frames see unoccluded: a point only one
-    frame sees is often one seen through a gap of the occlusion geometry."""
+    frame sees is often one seen through a gap of the occlusion geometry. The occlusion depth of the
+    frames still to render is saved on the way, so that rendering does not cast those rays again."""
     _start_worker(blocks, mesh_paths, options)
     renderer = _WORKER["renderer"]
     counts = np.zeros(len(blocks.xyz), np.uint16)
-    frames = [frame for _, sequence_frames in all_frames for frame in sequence_frames]
-    for _, camera, pose in ctx.progress(frames, "counting the frames that see each point", unit="frame"):
-        seen = renderer.visible_point_indices(camera, pose, renderer.occlusion(camera, pose))
+    pending = {(folder.name, name): folder for folder, name, _, _ in tasks}
+    frames = [(sequence, *frame) for sequence, sequence_frames in all_frames for frame in sequence_frames]
+    for sequence, name, camera, pose in ctx.progress(frames, "counting the frames that see each point", unit="frame"):
+        occlusion = renderer.occlusion(camera, pose)
+        if (sequence, name) in pending:
+            _save_npy(pending[sequence, name] / "occlusion" / f"{name}.npy", occlusion)
+        seen = renderer.visible_point_indices(camera, pose, occlusion)
         counts[seen] = np.minimum(counts[seen].astype(np.int64) + 1, 65535)
     keep = counts >= min_views
     log.info(f"{keep.sum()} of {len(keep)} cloud points seen by at least {min_views} frames")
@@ -210,7 +217,12 @@ def _render_frame(task) -> None:
     """Render one frame into the resume folder (atomic renames: a killed run leaves no torn file)."""
     folder, name, camera, pose = task
     renderer = _WORKER["renderer"]
-    occlusion = renderer.occlusion(camera, pose)
+    occlusion_path = folder / "occlusion" / f"{name}.npy"
+    if occlusion_path.is_file():  # cast by the frames-seen count, or by an interrupted run
+        occlusion = np.load(occlusion_path)
+    else:
+        occlusion = renderer.occlusion(camera, pose)
+        _save_npy(occlusion_path, occlusion)
     counts = np.zeros((camera.height, camera.width), np.int32) if _WORKER.get("confidence") else None
     depth = renderer.ground_truth(camera, pose, occlusion, counts)
     if counts is not None:
@@ -220,10 +232,13 @@ def _render_frame(task) -> None:
         np.savez_compressed(partial, points=np.minimum(counts, 65535).astype(np.uint16),
                             boundary_distance_px=renderer.boundary_distance_px(occlusion).astype(np.float16))
         os.replace(partial, target)
-    for target, array in ((folder / "occlusion" / f"{name}.npy", occlusion), (folder / f"{name}.npy", depth)):
-        partial = target.with_name(f".{target.stem}.partial.npy")
-        np.save(partial, array)
-        os.replace(partial, target)
+    _save_npy(folder / f"{name}.npy", depth)  # last: its presence marks the frame done
+
+
+def _save_npy(target: Path, array: np.ndarray) -> None:
+    partial = target.with_name(f".{target.stem}.partial.npy")
+    np.save(partial, array)
+    os.replace(partial, target)
 
 
 def plan(ctx: Context, scratch: Path, all_frames: list) -> tuple[dict, list]:
@@ -271,7 +286,8 @@ def run(ctx: Context) -> None:
         options = (section["occlusion_depth_threshold_m"], section["without_occluder"] == "keep",
                    section["boundary_mask_px"], section["boundary_relative_depth"])
         if section["min_views"] > 1:
-            blocks = seen_by_enough_frames(ctx, blocks, mesh_paths, options, all_frames, section["min_views"])
+            blocks = seen_by_enough_frames(ctx, blocks, mesh_paths, options, all_frames, section["min_views"],
+                                           tasks)
         render_all(ctx, tasks, blocks, mesh_paths, options)
     out = ctx.output("depth", directory=True)
     report = {}
