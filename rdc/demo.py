@@ -40,6 +40,7 @@ def write_reference_predictions(output: Path, truth: Path, frames: list[str], ro
 
 def pose_table(output: Path, truth: Path, sequences: list[str]) -> dict:
     from rdc.eval.poses import pose_errors
+    from rdc.geometry.poses import cam_from_world_matrix
     from rdc.io.poses import read_poses_txt
 
     rows = {}
@@ -50,7 +51,7 @@ def pose_table(output: Path, truth: Path, sequences: list[str]) -> dict:
         names = (truth / sequence / "frames.txt").read_text().split()
         true_cam_from_world = read_poses_txt(truth / sequence / "cam_from_world.txt")
         registered = np.isfinite(first_from_cam).all(axis=(1, 2))
-        ours = {n: _inverse(p) for n, p, ok in zip(names, first_from_cam, registered) if ok}
+        ours = {n: cam_from_world_matrix(p[:, :3], p[:, 3]) for n, p, ok in zip(names, first_from_cam, registered) if ok}
         reference = dict(zip(names, true_cam_from_world))
         errors = pose_errors(ours, reference)
         not_localized = sum(len((output / sequence / f).read_text().split())
@@ -59,11 +60,6 @@ def pose_table(output: Path, truth: Path, sequences: list[str]) -> dict:
                           "median_center_error_mm": 1000 * errors["median_center_error_m"],
                           "median_rotation_error_deg": errors["median_rotation_error_deg"]}
     return rows
-
-
-def _inverse(first_from_cam: np.ndarray) -> np.ndarray:
-    rotation, translation = first_from_cam[:, :3], first_from_cam[:, 3]
-    return np.hstack([rotation.T, (-rotation.T @ translation)[:, None]])
 
 
 def run_demo(out: Path, seed: int = 3) -> dict:

@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from rdc.errors import UserError
 from rdc.geometry.cloud_ops import median_spacing, point_to_plane_icp_with_scale, to_open3d
+from rdc.geometry.poses import rigid_matrix
 from rdc.geometry.sim3 import Sim3
 from rdc.io.meshlab import read_mlp, write_mlp
 from rdc.io.pointcloud import read_point_cloud, write_ply
@@ -166,19 +167,15 @@ def _occupancy(plane_xy, height, cell, origin, shape, bottom, band) -> np.ndarra
     return grid
 
 
-def _radius(xy: np.ndarray) -> float:
-    return float(np.quantile(np.linalg.norm(xy - np.median(xy, axis=0), axis=1), 0.9))
-
-
 def global_candidates(source_xyz, source_up, target_xyz, section) -> list[tuple[float, np.ndarray]]:
     """(score, target_from_source) hypotheses, best first. The cloud's up is its dominant plane's
     normal (either sign); the model is turned up onto it, then for each yaw step and scale factor
     (around the ratio of the top-view extents) the horizontal shift comes from the FFT
     cross-correlation of top-view occupancy maps in height bands; the score is their normalized
     correlation."""
-    target = to_open3d(target_xyz).voxel_down_sample(_radius(target_xyz[:, :2]) / 200)
+    target = to_open3d(target_xyz).voxel_down_sample(robust_radius(target_xyz[:, :2]) / 200)
     o3d.utility.random.seed(0)
-    plane, _ = target.segment_plane(_radius(target_xyz[:, :2]) / 100, 3, 1000)
+    plane, _ = target.segment_plane(robust_radius(target_xyz[:, :2]) / 100, 3, 1000)
     target_xyz = np.asarray(target.points)
     candidates = []
     for sign in (1.0, -1.0):
@@ -186,7 +183,7 @@ def global_candidates(source_xyz, source_up, target_xyz, section) -> list[tuple[
         basis = _horizontal_basis(up)  # rows: two horizontal axes, up
         level_source = source_xyz @ _rotation_between(source_up, up).T
         local_target = target_xyz @ basis.T
-        cell = _radius(local_target[:, :2]) / section["global_cells"]
+        cell = robust_radius(local_target[:, :2]) / section["global_cells"]
         origin = local_target[:, :2].min(axis=0) - 20 * cell
         shape = tuple(int(n) for n in np.ceil((local_target[:, :2].max(axis=0) - origin) / cell) + 20)
         bottom = np.quantile(local_target[:, 2], 0.02)
@@ -194,7 +191,7 @@ def global_candidates(source_xyz, source_up, target_xyz, section) -> list[tuple[
         grid = _occupancy(local_target[:, :2], local_target[:, 2], cell, origin, shape, bottom, band)
         padded = (2 * shape[0], 2 * shape[1])
         target_fft = np.fft.rfft2(grid, s=padded)
-        base_scale = _radius(local_target[:, :2]) / _radius((level_source @ basis.T)[:, :2])
+        base_scale = robust_radius(local_target[:, :2]) / robust_radius((level_source @ basis.T)[:, :2])
         center = origin + np.array(shape) * cell / 2
         for factor in section["global_scale_factors"]:
             for yaw in np.radians(np.arange(0, 360, section["global_yaw_step_deg"])):
@@ -210,14 +207,8 @@ def global_candidates(source_xyz, source_up, target_xyz, section) -> list[tuple[
                 shift = np.array([p if p < n else p - 2 * n for p, n in zip(peak, shape)]) * cell
                 score = correlation[peak] / np.sqrt(model.sum() * grid.sum())
                 translation = basis.T @ np.array([*(offset_xy + shift), bottom - source_bottom])
-                candidates.append((float(score), Sim3(1.0, np.eye(3), translation).matrix() @ _linear_matrix(linear)))
+                candidates.append((float(score), rigid_matrix(linear, translation)))
     return sorted(candidates, key=lambda c: -c[0])
-
-
-def _linear_matrix(linear: np.ndarray) -> np.ndarray:
-    matrix = np.eye(4)
-    matrix[:3, :3] = linear
-    return matrix
 
 
 def global_registration(source_xyz: np.ndarray, source_up: np.ndarray, target: o3d.geometry.PointCloud,
