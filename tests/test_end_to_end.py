@@ -2,9 +2,9 @@
 
 import json
 import shutil
-from collections import Counter
 import subprocess
 import sys
+from collections import Counter
 
 import numpy as np
 import pycolmap
@@ -13,14 +13,8 @@ import pytest
 from rdc.config import load_config
 from rdc.eval.poses import pose_errors
 from rdc.io.colmap import model_poses
-from rdc.io.poses import read_poses_txt
 from rdc.pipeline import Pipeline
-
-
-def _truth(root, video, renamed_to=None):
-    names = (root / "truth" / video / "frames.txt").read_text().split()
-    poses = read_poses_txt(root / "truth" / video / "cam_from_world.txt")
-    return {f"videos/{renamed_to or video}/frames/{n}.jpg": p for n, p in zip(names, poses)}
+from truth_poses import true_poses
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +39,8 @@ def test_a_video_added_later_is_localized_and_rendered_without_redoing_the_sfm(s
     assert kept_file.stat().st_ino == inode_before  # the old video's localization kept, not redone
     # the added video is the pass flight again: judged against the truth, in the frame the Sim3 of the
     # first two videos onto the truth defines (so it must land in the same frame, not just be smooth)
-    truth = {**_truth(scene_copy, "flight_orbit"), **_truth(scene_copy, "flight_pass")}
-    truth.update(_truth(scene_copy, "flight_pass", renamed_to="flight_again"))
+    truth = {**true_poses(scene_copy, "flight_orbit"), **true_poses(scene_copy, "flight_pass")}
+    truth.update(true_poses(scene_copy, "flight_pass", renamed_to="flight_again"))
     estimated = {}
     for video in ("flight_orbit", "flight_pass", "flight_again"):
         estimated.update(model_poses(pycolmap.Reconstruction(str(ws / "trajectories" / video / "model"))))

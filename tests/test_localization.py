@@ -11,18 +11,11 @@ import pytest
 
 from rdc.eval.poses import pose_errors
 from rdc.io.colmap import model_poses
-from rdc.io.poses import read_poses_txt
 from rdc.pipeline import Pipeline
 from rdc.steps.filter_trajectories import filter_video
+from truth_poses import true_poses
 
 VIDEOS = ("flight_orbit", "flight_pass")
-
-
-def _truth(root, sequence):
-    names = (root / "truth" / sequence / "frames.txt").read_text().split()
-    poses = read_poses_txt(root / "truth" / sequence / "cam_from_world.txt")
-    prefix = f"pictures/{sequence}/" if sequence == "dslr" else f"videos/{sequence}/frames/"
-    return {f"{prefix}{n}.jpg": p for n, p in zip(names, poses)}
 
 
 def test_every_video_frame_localized_with_mm_accuracy(synth_small, synth_small_localized, capsys):
@@ -32,7 +25,7 @@ def test_every_video_frame_localized_with_mm_accuracy(synth_small, synth_small_l
         table = pd.read_csv(ws / "localized" / video / "localization.csv")
         frames += 60
         localized += int((table.source != "failed").sum())
-        truth.update(_truth(synth_small, video))
+        truth.update(true_poses(synth_small, video))
         estimated.update(model_poses(pycolmap.Reconstruction(str(ws / "trajectories" / video / "model"))))
     errors = pose_errors(estimated, truth)
     with capsys.disabled():
@@ -50,7 +43,7 @@ def test_the_model_is_in_the_geo_frame(synth_small, synth_small_localized):
     """After georegistration the model is metric and upright to GPS accuracy (ICP refines later)."""
     ws = Path(synth_small_localized["workspace"])
     estimated = model_poses(pycolmap.Reconstruction(str(ws / "georegistered" / "model")))
-    errors = pose_errors(estimated, _truth(synth_small, "dslr"))
+    errors = pose_errors(estimated, true_poses(synth_small, "dslr"))
     assert abs(errors["sim3"].scale - 1) < 0.05
     assert np.degrees(np.arccos((np.trace(errors["sim3"].rotation) - 1) / 2)) < 5.0
 
@@ -58,7 +51,7 @@ def test_the_model_is_in_the_geo_frame(synth_small, synth_small_localized):
 def test_outlier_poses_are_flagged_and_interpolated(synth_small, synth_small_localized):
     ws = Path(synth_small_localized["workspace"])
     video = "flight_orbit"
-    truth = _truth(synth_small, video)
+    truth = true_poses(synth_small, video)
     raw = model_poses(pycolmap.Reconstruction(str(ws / "localized" / video / "model")))
     names = sorted(truth)
     poses = [raw.get(n) for n in names]

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
-import numpy as np
+from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
+from rdc.errors import UserError
 from rdc.geometry.poses import camera_center, rotation_angle_deg
 from rdc.geometry.sim3 import Sim3, umeyama
+from rdc.io.poses import read_poses_txt
 
 
 def pose_errors(estimated: dict[str, np.ndarray], reference: dict[str, np.ndarray],
@@ -31,13 +36,6 @@ def odometry_scales(dataset, poses_root, frames: list[str]) -> dict[str, float]:
     """Per frame `<sequence>/<name>`: |true displacement| / |predicted displacement| to the next frame
     (the previous one for a sequence's last frame), true from `<dataset>/<sequence>/poses.txt`,
     predicted from `<poses_root>/<sequence>/poses.txt` (KITTI layout, the same rows)."""
-    from pathlib import Path
-
-    import pandas as pd
-
-    from rdc.errors import UserError
-    from rdc.io.poses import read_poses_txt
-
     dataset, poses_root = Path(dataset), Path(poses_root)
     scales = {}
     for sequence in sorted({f.split("/")[0] for f in frames}):

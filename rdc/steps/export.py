@@ -78,7 +78,7 @@ def export_sequence(target: Path, names: list[str], images: list[Path], poses: l
     try:
         for name, image, frame_status in rendered:
             depth = np.load(depth_dir / f"{name}.npy")
-            occlusion = np.load(depth_dir / "occlusion" / f"{name}.npy")
+            occlusion = np.load(depth_dir / "occlusion" / f"{name}.npy") if video else None
             if out_camera is camera:
                 shutil.copy(image, target / f"{name}{image.suffix.lower()}")
                 rgb = read_rgb(image) if video else None
@@ -87,7 +87,8 @@ def export_sequence(target: Path, names: list[str], images: list[Path], poses: l
                 cv2.imwrite(str(target / f"{name}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                             [cv2.IMWRITE_JPEG_QUALITY, 95])
                 depth = min_pool_depth(depth, out_camera.width, out_camera.height)
-                occlusion = min_pool_depth(occlusion, out_camera.width, out_camera.height, invalid=0.0)
+                if video:
+                    occlusion = min_pool_depth(occlusion, out_camera.width, out_camera.height, invalid=0.0)
             np.save(target / f"{name}.npy", depth)
             if section["kitti_png"]:
                 cv2.imwrite(str(target / f"{name}.png"), kitti_png(depth))

@@ -18,9 +18,8 @@ import pycolmap
 
 from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import write_model
-from rdc.io.metadata import read_tables
+from rdc.io.metadata import read_tables, sampled_videos_digest
 from rdc.step import Context, Step
-from rdc.io.metadata import sampled_videos_digest
 
 log = logging.getLogger("rdc.georegister")
 

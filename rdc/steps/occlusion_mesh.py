@@ -217,6 +217,7 @@ def run(ctx: Context) -> None:
     log.info(f"occlusion mesh ({section['method']}): {report['triangles']} triangles, {report['splats']} splats, "
              f"{seen.mean():.0%} of {len(points)} points with visibility")
 
+
 STEP = Step(
     name="occlusion_mesh",
     doc="occlusion mesh from the cloud: visibility transfer, Delaunay graph cut (or Poisson), splats",

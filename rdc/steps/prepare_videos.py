@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from rdc.config import section_hash
 from rdc.errors import UserError
 from rdc.io.metadata import read_user_metadata, write_table
 from rdc.io.video import VIDEO_SUFFIXES, extract_frames, frame_name, probe
-from rdc.config import section_hash
 from rdc.step import Context, Step, unit_key
 from rdc.workspace import digest
 

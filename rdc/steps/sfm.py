@@ -17,10 +17,9 @@ from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
 from rdc.io.colmap import CPU, extract_camera_group, extraction_options, match_pairs, write_model
-from rdc.io.metadata import read_tables
+from rdc.io.metadata import read_tables, sampled_videos_digest
 from rdc.step import Context, Step
 from rdc.workspace import remove_path
-from rdc.io.metadata import sampled_videos_digest
 
 log = logging.getLogger("rdc.sfm")
 
