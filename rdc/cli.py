@@ -87,34 +87,53 @@ def _cmd_demo(args) -> int:
     return 0 if result else 1
 
 
-def _cmd_eval(args) -> int:
-    from pathlib import Path
-
-    from tqdm import tqdm
-
-    from rdc.eval.report import evaluate
-    from rdc.log import console_stream
-
-    predictions = {}
-    for spec in args.pred:
+def _named_paths(specs, option: str) -> dict:
+    out = {}
+    for spec in specs or []:
         name, sep, path = spec.partition("=")
         if not sep or not name or not path:
-            raise UserError(f"--pred {spec!r}: expected NAME=PATH")
-        predictions[name] = Path(path)
-    poses = {}
-    for spec in args.pred_poses or []:
-        name, sep, path = spec.partition("=")
-        if not sep or name not in predictions:
-            raise UserError(f"--pred-poses {spec!r}: expected NAME=FOLDER with NAME one of the --pred names")
-        poses[name] = Path(path)
+            raise UserError(f"{option} {spec!r}: expected NAME=PATH")
+        out[name] = Path(path)
+    return out
+
+
+def _ranges(text: str | None) -> tuple:
+    if not text:
+        return ()
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise UserError(f"--ranges {text!r}: expected depths in metres separated by commas, "
+                        "e.g. 0,10,20,40,80") from None
+
+
+def _cmd_eval(args) -> int:
+    from tqdm import tqdm
+
+    from rdc.eval.report import CLI_COLUMNS, evaluate
+    from rdc.log import console_stream
+
+    predictions = _named_paths(args.pred, "--pred")
+    references = _named_paths(args.reference, "--reference")
+    poses = _named_paths(args.pred_poses, "--pred-poses")
+    unknown = set(poses) - set(predictions) - set(references)
+    if unknown:
+        raise UserError(f"--pred-poses {sorted(unknown)[0]}: NAME must be one of the --pred names")
     bar = lambda frames: tqdm(frames, desc="eval", unit="frame", file=console_stream(), disable=None)  # noqa: E731
     summary = evaluate(Path(args.dataset), predictions, Path(args.out), args.list and Path(args.list),
                        args.fpv and Path(args.fpv), args.min_depth, args.max_depth, args.scale,
-                       args.interpolation, bar, poses)
-    keys = ("MAE", "MRE", "SAE", "P_1.25", "abs_rel", "rmse", "a1")
-    print("algorithm  " + "  ".join(f"{k:>8}" for k in keys))
+                       args.interpolation, bar, poses, protocol=args.protocol, align=args.align,
+                       align_per=args.align_per, crop=args.crop, invalid=args.invalid, ranges=_ranges(args.ranges),
+                       references=references, workers=args.workers)
+    from rdc.eval.protocols import PROTOCOL_COLUMNS
+
+    keys = CLI_COLUMNS.get(args.protocol, ("density", *PROTOCOL_COLUMNS[args.protocol]))
+    width = max(len(n) for n in summary)
+    print(f"protocol {args.protocol}")
+    print(f"{'algorithm':<{width}}  " + "  ".join(f"{k:>11}" for k in keys))
     for name, values in summary.items():
-        print(f"{name:<10} " + "  ".join(f"{values[k]:8.4f}" for k in keys))
+        print(f"{name:<{width}}  " + "  ".join(f"{values[k]:11.4f}" for k in keys)
+              + ("  (reference)" if name in references else ""))
     print(f"report: {Path(args.out) / 'summary.md'}")
     return 0
 
@@ -155,17 +174,33 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--dataset", required=True, help="folder of <sequence>/<frame>.npy ground truth")
     ev.add_argument("--pred", action="append", required=True, metavar="NAME=PATH",
                     help="predictions: a folder mirroring the dataset (.npy or 16-bit .png) or an .npz")
+    ev.add_argument("--reference", action="append", metavar="NAME=PATH",
+                    help="a reference predictor (same formats), reported apart and not ranked")
     ev.add_argument("--list", help="frames to evaluate (test_files.txt)")
     ev.add_argument("--fpv", help="flight-path vector per frame (fpv.txt: frame x y)")
-    ev.add_argument("--min-depth", type=float, default=0.01)
-    ev.add_argument("--max-depth", type=float, default=250.0)
+    ev.add_argument("--protocol", choices=("rdc", "kitti", "monodepth2", "eigen"), default="rdc",
+                    help="defaults of depth range, crop, alignment, missing predictions and metric table "
+                         "(docs/metrics.md); every option below overrides them")
+    ev.add_argument("--min-depth", type=float, default=None, help="GT counts where min < gt < max (m)")
+    ev.add_argument("--max-depth", type=float, default=None)
+    ev.add_argument("--crop", choices=("none", "garg", "eigen"), default=None)
+    ev.add_argument("--align", choices=("none", "median", "scale", "scale-shift"), default=None,
+                    help="median: median(gt) / median(pred); scale: least squares in depth; scale-shift: "
+                         "least squares in disparity")
+    ev.add_argument("--align-per", choices=("image", "sequence"), default="image",
+                    help="fit the alignment on each image or on each sequence")
+    ev.add_argument("--invalid", choices=("fail", "exclude", "interpolate"), default=None,
+                    help="predictions NaN, inf or <= 0 on GT pixels: fail (misses in every threshold "
+                         "metric), exclude (left out), interpolate (filled as the KITTI devkit does)")
+    ev.add_argument("--ranges", metavar="D0,D1,...", help="GT depth range edges (m) for a per-range breakdown")
     ev.add_argument("--scale", choices=("none", "median", "odometry"), default="none",
-                    help="median: per-image median ratio; odometry: per frame, true over predicted "
-                         "displacement to the next frame (the predictor's <sequence>/poses.txt)")
+                    help="odometry: per frame, true over predicted displacement to the next frame (the "
+                         "predictor's <sequence>/poses.txt); median: the same as --align median")
     ev.add_argument("--pred-poses", action="append", metavar="NAME=FOLDER",
                     help="where prediction NAME's <sequence>/poses.txt are (default: in its folder)")
     ev.add_argument("--interpolation", choices=("nearest", "linear"), default="nearest",
-                    help="resizing of predictions of another resolution")
+                    help="resizing of predictions of another resolution (same aspect ratio)")
+    ev.add_argument("--workers", type=int, default=0, help="processes (0: one per CPU, at most 8)")
     ev.add_argument("--out", default="report", help="report folder")
     ev.set_defaults(func=_cmd_eval)
 

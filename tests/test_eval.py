@@ -32,13 +32,13 @@ def test_pooled_and_per_image_metrics_equal_plain_formulas():
     g = np.concatenate([gt[np.isfinite(gt)] for gt in gts])
     e = np.concatenate([est[np.isfinite(gt)] for gt, est in zip(gts, ests)])
     e = np.clip(e, 1e-2, 250)
-    assert summary["MAE"] == pytest.approx(np.mean(np.abs(e - g)))
-    assert summary["MRE"] == pytest.approx(np.mean(np.abs(e - g) / g))
-    assert summary["MLE"] == pytest.approx(np.mean(np.abs(np.log(e) - np.log(g))))
-    assert summary["SAE"] == pytest.approx(np.sqrt(np.mean((e - g) ** 2)))
-    assert summary["SLE"] == pytest.approx(np.sqrt(np.mean((np.log(e) - np.log(g)) ** 2)))
+    assert summary["MAE"] == pytest.approx(np.mean(np.abs(e - g)), rel=1e-10)
+    assert summary["MRE"] == pytest.approx(np.mean(np.abs(e - g) / g), rel=1e-10)
+    assert summary["MLE"] == pytest.approx(np.mean(np.abs(np.log(e) - np.log(g))), rel=1e-10)
+    assert summary["SAE"] == pytest.approx(np.sqrt(np.mean((e - g) ** 2)), rel=1e-10)
+    assert summary["SLE"] == pytest.approx(np.sqrt(np.mean((np.log(e) - np.log(g)) ** 2)), rel=1e-10)
     for key, delta in (("P_1.25", 1.25), ("P_1.25^2", 1.5625), ("P_1.25^3", 1.953125)):
-        assert summary[key] == pytest.approx(np.mean(np.abs(np.log(e / g)) <= np.log(delta)))
+        assert summary[key] == pytest.approx(np.mean(np.abs(np.log(e / g)) <= np.log(delta)), rel=1e-10)
     abs_rel, rmse, silog, a1 = [], [], [], []
     for gt, est in zip(gts, ests):
         m = np.isfinite(gt)
@@ -48,10 +48,10 @@ def test_pooled_and_per_image_metrics_equal_plain_formulas():
         d = np.log(ee) - np.log(gg)
         silog.append(np.sqrt(np.mean(d ** 2) - np.mean(d) ** 2) * 100)
         a1.append(np.mean(np.maximum(gg / ee, ee / gg) < 1.25))
-    assert summary["abs_rel"] == pytest.approx(np.mean(abs_rel))
-    assert summary["rmse"] == pytest.approx(np.mean(rmse))
-    assert summary["silog"] == pytest.approx(np.mean(silog))
-    assert summary["a1"] == pytest.approx(np.mean(a1))
+    assert summary["abs_rel"] == pytest.approx(np.mean(abs_rel), rel=1e-10)
+    assert summary["rmse"] == pytest.approx(np.mean(rmse), rel=1e-10)
+    assert summary["silog"] == pytest.approx(np.mean(silog), rel=1e-10)
+    assert summary["a1"] == pytest.approx(np.mean(a1), rel=1e-10)
 
 
 def test_perfect_prediction_and_a_hand_computed_case():
@@ -69,16 +69,35 @@ def test_perfect_prediction_and_a_hand_computed_case():
     assert s["P_1.25"] == pytest.approx(1 / 3)
 
 
-def test_invalid_predictions_are_counted_and_left_out():
+def test_invalid_predictions_exclude_policy_leaves_them_out():
+    gt = np.full((2, 3), 10.0)
+    est = np.array([[10.0, np.nan, -1.0], [0.0, np.inf, 12.0]])
+    acc = Accumulator(invalid="exclude")
+    acc.add(gt, est)
+    s = acc.summary()
+    assert s["invalid_estimates"] == 4 and s["pixels"] == 2 and s["density"] == pytest.approx(2 / 6)
+    assert s["MAE"] == pytest.approx(1.0)
+    assert s["P_1.25"] == 1.0 and s["a1"] == 1.0  # both predicted pixels are within 1.25
+    with pytest.raises(ValueError, match="shape"):
+        acc.add(gt, np.ones((3, 3)))
+
+
+def test_invalid_predictions_fail_policy_counts_them_as_misses():
+    """The default: NaN, inf, 0 and negative predictions miss every threshold; error metrics stay over
+    the predicted pixels, next to the density."""
     gt = np.full((2, 3), 10.0)
     est = np.array([[10.0, np.nan, -1.0], [0.0, np.inf, 12.0]])
     acc = Accumulator()
     acc.add(gt, est)
     s = acc.summary()
-    assert s["invalid_estimates"] == 4 and s["pixels"] == 2
-    assert s["MAE"] == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="shape"):
-        acc.add(gt, np.ones((3, 3)))
+    assert s["density"] == pytest.approx(2 / 6) and s["pixels"] == 2 and s["gt_pixels"] == 6
+    assert s["MAE"] == pytest.approx(1.0) and s["abs_rel"] == pytest.approx(0.1)
+    for key in ("P_1.25", "P_1.25^2", "P_1.25^3", "a1", "a2", "a3"):
+        assert s[key] == pytest.approx(2 / 6), key
+    nan_everywhere = Accumulator()
+    nan_everywhere.add(gt, np.full(gt.shape, np.nan))
+    s = nan_everywhere.summary()
+    assert s["a1"] == 0 and s["P_1.25"] == 0 and s["density"] == 0 and s["frames_without_prediction"] == 1
 
 
 @pytest.fixture
@@ -135,8 +154,12 @@ def test_cli_eval(dataset, tmp_path):
     result = subprocess.run([sys.executable, "-m", "rdc.cli", "eval", "--dataset", str(root), "--pred",
                              f"constant={pred}", "--out", str(tmp_path / "r")], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    assert "constant" in result.stdout
-    assert json.loads((tmp_path / "r" / "summary.json").read_text())["constant"]["frames"] == 3
+    assert "constant" in result.stdout and "protocol rdc" in result.stdout
+    data = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert data["predictors"]["constant"]["frames"] == 3
+    assert data["settings"]["protocol"] == "rdc" and data["settings"]["align"] == "none"
+    g = np.concatenate([gt[np.isfinite(gt)] for gt in gts])
+    assert data["predictors"]["constant"]["MAE"] == pytest.approx(np.mean(np.abs(20.0 - g)), rel=1e-9)
 
 
 def test_fpv_wise_error_plot_and_its_distances(dataset, tmp_path):
@@ -155,6 +178,9 @@ def test_fpv_wise_error_plot_and_its_distances(dataset, tmp_path):
 
     evaluate(root, {"pred": pred}, tmp_path / "report", fpv_file=fpv)
     assert (tmp_path / "report" / "error_vs_fpv.png").stat().st_size > 0
+    table = np.genfromtxt(tmp_path / "report" / "error_vs_fpv.csv", delimiter=",", names=True, dtype=None,
+                          encoding=None)
+    assert table["pixels"].sum() == sum(np.isfinite(gt).sum() for gt in gts)  # every scored pixel, none beyond
     acc = Accumulator(fpv_max_px=40, fpv_bins=8)
     for i, gt in enumerate(gts):
         acc.add(gt, Prediction("p", pred).load(f"seq/{i:06d}", gt.shape), read_fpv(fpv)[f"seq/{i:06d}"])

@@ -1,4 +1,5 @@
-"""`rdc eval`: score predicted depth against a dataset's ground truth, with distributions and plots.
+"""`rdc eval`: score predicted depth against a dataset's ground truth under a protocol, with counts,
+per-sequence and per-range breakdowns, distributions and plots (docs/metrics.md).
 
 A dataset is a folder of `<sequence>/<frame>.npy` ground-truth maps (float32 metres, inf = none),
 as the export and the workspace's depth/ write them. A prediction is a folder mirroring it with
@@ -9,231 +10,200 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from rdc.errors import UserError
+from rdc.eval import plots
+from rdc.eval.engine import Job, Workers, auto_workers, chunks, fit_sequences, score
+from rdc.eval.inputs import (Prediction, check_ground_truth, check_predictions, dataset_frames, load_gt,
+                             read_fpv)
+from rdc.eval.metrics import LOWER_IS_BETTER, METRICS
 from rdc.eval.poses import odometry_scales
-from rdc.eval.metrics import (DELTAS, LOG_RATIO_BINS, LOG_RATIO_RANGE, Accumulator, histogram_quantiles,
-                              valid_pairs)
-from rdc.plotting import pyplot
+from rdc.eval.protocols import Settings, describe, resolve_settings
 
+__all__ = ["evaluate", "Prediction", "read_fpv", "dataset_frames", "CLI_COLUMNS"]
 log = logging.getLogger("rdc.eval")
-LOWER_IS_BETTER = {"MAE", "MRE", "MLE", "SAE", "SLE", "abs_rel", "sq_rel", "rmse", "rmse_log", "silog", "log10"}
-
-
-def dataset_frames(dataset: Path, list_file: Path | None) -> list[str]:
-    if list_file is not None:
-        names = [line.split()[0] for line in Path(list_file).read_text().splitlines() if line.strip()]
-        return [n.removesuffix(".npy").removesuffix(".jpg") for n in names]
-    return sorted(p.relative_to(dataset).with_suffix("").as_posix() for p in dataset.glob("*/*.npy"))
-
-
-class Prediction:
-    def __init__(self, name: str, path: Path, interpolation: str = "nearest"):
-        self.name, self.path = name, Path(path)
-        self.npz = np.load(self.path) if self.path.suffix == ".npz" else None
-        self.interpolation = {"nearest": cv2.INTER_NEAREST, "linear": cv2.INTER_LINEAR}[interpolation]
-        self.warned = False
-
-    def has(self, frame: str) -> bool:
-        if self.npz is not None:
-            return frame in self.npz.files
-        return (self.path / f"{frame}.npy").is_file() or (self.path / f"{frame}.png").is_file()
-
-    def load(self, frame: str, shape: tuple[int, int]) -> np.ndarray:
-        if self.npz is not None:
-            depth = np.asarray(self.npz[frame], np.float32)
-        elif (self.path / f"{frame}.npy").is_file():
-            depth = np.load(self.path / f"{frame}.npy").astype(np.float32)
-        else:
-            raw = cv2.imread(str(self.path / f"{frame}.png"), cv2.IMREAD_UNCHANGED)
-            depth = np.where(raw > 0, raw.astype(np.float32) / 256.0, np.nan)
-        depth = np.squeeze(depth)
-        if depth.shape != shape:
-            if not self.warned:
-                log.warning(f"{self.name}: predictions of {depth.shape[1]}x{depth.shape[0]} resized to the "
-                            f"ground truth's {shape[1]}x{shape[0]}")
-                self.warned = True
-            depth = cv2.resize(depth, (shape[1], shape[0]), interpolation=self.interpolation)
-        return depth
-
-
-def read_fpv(path: Path | None) -> dict:
-    """fpv.txt: `<frame> <x_px> <y_px>` per line."""
-    if path is None:
-        return {}
-    out = {}
-    for line in Path(path).read_text().splitlines():
-        parts = line.split()
-        if len(parts) >= 3:
-            out[parts[0].removesuffix(".jpg")] = (float(parts[1]), float(parts[2]))
-    return out
-
-
-def median_scale(gt: np.ndarray, est: np.ndarray, min_depth: float, max_depth: float) -> float:
-    mask, g, _, _ = valid_pairs(gt, est, min_depth, max_depth)
-    return float(np.median(g) / np.median(est[mask])) if mask.any() else 1.0
+CLI_COLUMNS = {"rdc": ("density", "MAE", "MRE", "SAE", "P_1.25", "abs_rel", "rmse", "a1")}
 
 
 def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: Path | None = None,
-             fpv_file: Path | None = None, min_depth: float = 1e-2, max_depth: float = 250.0,
+             fpv_file: Path | None = None, min_depth: float | None = None, max_depth: float | None = None,
              scale: str = "none", interpolation: str = "nearest", progress=None,
-             prediction_poses: dict[str, Path] | None = None) -> dict:
-    dataset = Path(dataset)
+             prediction_poses: dict[str, Path] | None = None, *, protocol: str = "rdc", align: str | None = None,
+             align_per: str = "image", crop: str | None = None, invalid: str | None = None, ranges=None,
+             references: dict[str, Path] | None = None, workers: int | None = None) -> dict:
+    """Score every predictor (and reference predictor) and write the report into `out`; returns
+    {name: overall metrics and counts}. None options take the protocol's default."""
+    settings = resolve_settings(protocol, min_depth, max_depth, crop, align, align_per, invalid, scale, ranges)
+    dataset, out = Path(dataset), Path(out)
     frames = dataset_frames(dataset, list_file)
     if not frames:
         raise UserError(f"{dataset}: no ground-truth frame (<sequence>/<frame>.npy) found")
-    preds = {name: Prediction(name, path, interpolation) for name, path in predictions.items()}
-    for pred in preds.values():
-        if not pred.path.exists():
-            raise UserError(f"--pred {pred.name}: {pred.path} not found")
-        missing = [f for f in frames if not pred.has(f)]
-        if missing:
-            raise UserError(f"--pred {pred.name}: {len(missing)} of {len(frames)} frames missing, first: "
-                            + ", ".join(missing[:3]))
-    odometry = {}
-    if scale == "odometry":  # one factor per frame from the predictor's own motion
-        for name, pred in preds.items():
-            poses_root = (prediction_poses or {}).get(name, pred.path)
-            odometry[name] = odometry_scales(dataset, poses_root, frames)
-            bad = [f for f in frames if not np.isfinite(odometry[name][f]) or odometry[name][f] <= 0]
-            if bad:
-                log.warning(f"{name}: no odometry scale for {len(bad)} frames (missing or zero motion), "
-                            f"first: {bad[0]}; they are left unscaled")
-    fpv = read_fpv(fpv_file)
-    accumulators = {name: Accumulator(min_depth, max_depth) for name in preds}
-    iterator = progress(frames) if progress else frames
-    for frame in iterator:
-        gt = np.load(dataset / f"{frame}.npy")
-        for name, pred in preds.items():
-            est = pred.load(frame, gt.shape)
-            if scale == "median":
-                est = est * median_scale(gt, est, min_depth, max_depth)
-            elif scale == "odometry":
-                factor = odometry[name].get(frame, np.nan)
-                est = est * factor if np.isfinite(factor) and factor > 0 else est
-            accumulators[name].add(gt, est, fpv.get(frame))
-    out.mkdir(parents=True, exist_ok=True)
+    references = dict(references or {})
+    clash = set(predictions) & set(references)
+    if clash:
+        raise UserError(f"{', '.join(sorted(clash))}: given both as --pred and --reference")
+    paths = {**predictions, **references}
+    preds = {name: Prediction(name, path, interpolation) for name, path in paths.items()}
+    check_predictions(preds, frames)
+    check_ground_truth(dataset, frames)
+    job = Job(dataset, {name: (Path(p), interpolation) for name, p in paths.items()}, settings, read_fpv(fpv_file),
+              _odometry(dataset, preds, frames, prediction_poses) if settings.odometry else {},
+              load_gt(dataset, frames[0]).shape)
+    count = auto_workers(len(frames), workers)
+    frame_chunks = chunks(frames, count)
+    with Workers(count, job) as pool:
+        per_sequence = settings.align_per == "sequence" and settings.align != "none"
+        fitted = fit_sequences(pool, frame_chunks) if per_sequence else {}
+        accumulators, resized = score(pool, frame_chunks, fitted, progress)
+    for name, shape in resized.items():
+        gt_shape = job.map_shape
+        log.warning(f"{name}: predictions of {shape[1]}x{shape[0]} resized to the ground truth's "
+                    f"{gt_shape[1]}x{gt_shape[0]}")
     summary = {name: acc.summary() for name, acc in accumulators.items()}
-    for name, acc in accumulators.items():
-        if acc.invalid_estimates:
-            log.warning(f"{name}: {acc.invalid_estimates} predicted pixels are NaN, inf, zero or negative: "
-                        "counted as invalid and left out")
-    write_report(out, summary, accumulators, dataset, frames, preds, bool(fpv))
+    _warn_missing(summary, settings)
+    out.mkdir(parents=True, exist_ok=True)
+    write_report(out, accumulators, settings, dataset, frames, preds, set(references), bool(job.fpv), fitted)
     return summary
 
 
-def write_report(out: Path, summary: dict, accumulators: dict, dataset: Path, frames: list[str], preds: dict,
-                 with_fpv: bool) -> None:
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    plots = plot_distributions(out, accumulators, with_fpv)
-    plots.append(plot_samples(out, dataset, frames, preds))
-    keys = [k for k in next(iter(summary.values())) if k not in ("pixels", "frames", "invalid_estimates")]
-    lines = ["# Depth evaluation", "", f"{len(frames)} frames of `{dataset}`.", "",
-             "| algorithm | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    best = {k: (min if k in LOWER_IS_BETTER else max)(s[k] for s in summary.values()) for k in keys}
+def _odometry(dataset: Path, preds: dict, frames: list[str], prediction_poses) -> dict:
+    """{name: {frame: factor}}: true over predicted displacement to the next frame."""
+    factors = {}
+    for name, pred in preds.items():
+        poses_root = (prediction_poses or {}).get(name, pred.path)
+        factors[name] = odometry_scales(dataset, poses_root, frames)
+        bad = [f for f in frames if not np.isfinite(factors[name][f]) or factors[name][f] <= 0]
+        if bad:
+            log.warning(f"{name}: no odometry scale for {len(bad)} frames (missing or zero motion), "
+                        f"first: {bad[0]}; they are left unscaled")
+    return factors
+
+
+def _warn_missing(summary: dict, settings: Settings) -> None:
+    policy = {"fail": "counted as misses in the threshold metrics", "exclude": "left out of every metric",
+              "interpolate": "filled as the KITTI devkit does"}[settings.invalid]
     for name, values in summary.items():
-        cells = [f"**{values[k]:.4g}**" if values[k] == best[k] else f"{values[k]:.4g}" for k in keys]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "Pooled over all pixels: MAE, MRE, MLE, SAE, SLE, P_delta; averaged per image: the others "
-              "(see docs/metrics.md).", ""] + [f"![{p.stem}]({p.name})" for p in plots]
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
+        if values["invalid_estimates"]:
+            log.warning(f"{name}: {values['invalid_estimates']} of {values['gt_pixels']} GT pixels have no valid "
+                        f"prediction (NaN, inf, zero or negative; density {values['density']:.2%}): {policy}")
 
 
-def plot_distributions(out: Path, accumulators: dict, with_fpv: bool) -> list[Path]:
-    plt = pyplot()
+def _clean(value):
+    """JSON-safe: NaN and inf as null, numpy scalars as Python numbers."""
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
 
-    paths = []
-    for key, label in (("rel_by_gt", "ground-truth depth (m)"), ("rel_by_est", "estimated depth (m)")):
-        fig, ax = plt.subplots(figsize=(8, 5))
-        rows = []
-        for name, acc in accumulators.items():
-            q = histogram_quantiles(getattr(acc, key))
-            centers = np.sqrt(acc.depth_edges[:-1] * acc.depth_edges[1:])
-            ax.plot(centers, q[:, 1], label=name)
-            ax.fill_between(centers, q[:, 0], q[:, 2], alpha=0.25)
-            rows += [(name, c, *v) for c, v in zip(centers, q)]
-        ax.set(xscale="log", xlabel=label, ylabel="relative error |est - gt| / gt (median, 25-75 %)")
-        ax.legend()
-        path = out / f"error_vs_{key.removeprefix('rel_by_')}_depth.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        np.savetxt(path.with_suffix(".csv"), np.array([r[1:] for r in rows]), delimiter=",",
-                   header="depth_m,q25,median,q75 (algorithms in the order of summary.json)", fmt="%.6g")
-        paths.append(path)
-    fig, ax = plt.subplots(figsize=(8, 5))
-    edges = np.linspace(*LOG_RATIO_RANGE, LOG_RATIO_BINS + 1)
-    ratio = np.exp(0.5 * (edges[:-1] + edges[1:]))
-    columns = [ratio]
+
+def report_data(accumulators: dict, settings: Settings, dataset: Path, frames: list[str], references: set) -> dict:
+    predictors = {}
     for name, acc in accumulators.items():
-        density = acc.log_ratio_hist / max(acc.log_ratio_hist.sum(), 1)
-        ax.plot(ratio, density, label=name)
-        columns.append(density)
-    for delta in DELTAS:
-        ax.axvline(delta, color="gray", ls=":")
-        ax.axvline(1 / delta, color="gray", ls=":")
-    ax.set(xscale="log", xlabel="est / gt", ylabel="share of pixels", title="log-ratio distribution")
-    ax.legend()
-    path = out / "log_ratio.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    np.savetxt(out / "log_ratio.csv", np.stack(columns, 1), delimiter=",", fmt="%.6g",
-               header="ratio," + ",".join(accumulators))
-    paths.append(path)
+        predictors[name] = {**acc.summary(), "reference": name in references,
+                            "alignment_factors": acc.alignment_factors(), "sequences": acc.by_sequence(),
+                            "ranges": acc.by_range()}
+    sequences = sorted({f.split("/")[0] for f in frames})
+    return {"settings": {**settings.as_dict(), "dataset": str(dataset), "frames": len(frames),
+                         "sequences": sequences, "columns": ["density", *settings.columns]},
+            "predictors": predictors}
+
+
+def write_report(out: Path, accumulators: dict, settings: Settings, dataset: Path, frames: list[str], preds: dict,
+                 references: set, with_fpv: bool, fitted: dict | None = None) -> None:
+    data = report_data(accumulators, settings, dataset, frames, references)
+    (out / "summary.json").write_text(json.dumps(_clean(data), indent=2))
+    paths = [plots.plot_error_vs_depth(out, accumulators, "gt", "ground-truth depth (m)"),
+             plots.plot_error_vs_depth(out, accumulators, "est", "predicted depth (m), as scored"),
+             plots.plot_log_ratio(out, accumulators)]
     if with_fpv:
-        fig, ax = plt.subplots(figsize=(8, 5))
-        for name, acc in accumulators.items():
-            q = histogram_quantiles(acc.rel_by_fpv)
-            centers = (np.arange(acc.fpv_bins) + 0.5) * acc.fpv_max_px / acc.fpv_bins
-            ax.plot(centers, q[:, 1], label=name)
-            ax.fill_between(centers, q[:, 0], q[:, 2], alpha=0.25)
-        ax.set(xlabel="distance to the flight-path vector (px)", ylabel="relative error (median, 25-75 %)")
-        ax.legend()
-        path = out / "error_vs_fpv.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        paths.append(path)
-    fig, axes = plt.subplots(1, len(accumulators), figsize=(6 * len(accumulators), 4.5), squeeze=False)
-    for ax, (name, acc) in zip(axes[0], accumulators.items()):
-        if acc.error_map_sum is not None:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                image = ax.imshow(acc.error_map_sum / acc.error_map_count, cmap="magma", vmin=0)
-            fig.colorbar(image, ax=ax, label="mean relative error")
-        ax.set_title(f"{name}: per-pixel mean error")
-        ax.axis("off")
-    path = out / "error_map.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    paths.append(path)
-    return paths
+        paths.append(plots.plot_error_vs_fpv(out, accumulators))
+    paths.append(plots.plot_error_map(out, accumulators))
+    paths.append(plots.plot_samples(out, dataset, frames, preds, settings, fitted))
+    (out / "summary.md").write_text("\n".join(summary_markdown(data, settings, paths)) + "\n")
 
 
-def plot_samples(out: Path, dataset: Path, frames: list[str], preds: dict, count: int = 3) -> Path:
-    plt = pyplot()
+def header(key: str) -> str:
+    unit = METRICS[key][0]
+    return f"{key} ({unit})" if unit and unit != "share" else key
 
-    picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(count, len(frames))).astype(int)]
-    columns = 2 + len(preds)
-    fig, axes = plt.subplots(len(picks), columns, figsize=(4 * columns, 3 * len(picks)), squeeze=False)
-    for row, frame in zip(axes, picks):
-        gt = np.load(dataset / f"{frame}.npy")
-        image_path = next((p for p in (dataset / f"{frame}.jpg", dataset / f"{frame}.png") if p.is_file()), None)
-        if image_path is not None:
-            row[0].imshow(cv2.imread(str(image_path))[:, :, ::-1])
-        finite = gt[np.isfinite(gt)]
-        vmax = float(np.quantile(finite, 0.98)) if finite.size else 1.0
-        row[1].imshow(np.where(np.isfinite(gt), gt, np.nan), cmap="turbo", vmin=0, vmax=vmax)
-        row[0].set_title(frame)
-        row[1].set_title("ground truth")
-        for ax, (name, pred) in zip(row[2:], preds.items()):
-            ax.imshow(pred.load(frame, gt.shape), cmap="turbo", vmin=0, vmax=vmax)
-            ax.set_title(name)
-        for ax in row:
-            ax.axis("off")
-    fig.tight_layout()
-    path = out / "samples.png"
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+
+def _cell(value, best=None) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    text = f"{value:.4g}"
+    return f"**{text}**" if best is not None and value == best else text
+
+
+def metric_table(rows: list[tuple[str, dict]], columns: list[str], lead: list[str], bold: bool = True) -> list[str]:
+    """Markdown table, one row per (label cells, values); the best value of each column in bold."""
+    best = {}
+    for key in columns:
+        values = [v[key] for _, v in rows if v.get(key) is not None and math.isfinite(v[key])]
+        if bold and len(rows) > 1 and values:
+            best[key] = (min if key in LOWER_IS_BETTER else max)(values)
+    lines = ["| " + " | ".join(lead + [header(k) for k in columns]) + " |", "|---" * (len(lead) + len(columns)) + "|"]
+    for label, values in rows:
+        lines.append("| " + label + " | " + " | ".join(_cell(values.get(k), best.get(k)) for k in columns) + " |")
+    return lines
+
+
+def summary_markdown(data: dict, settings: Settings, plot_paths: list[Path]) -> list[str]:
+    s, predictors = data["settings"], data["predictors"]
+    columns = s["columns"]
+    methods = [(n, p) for n, p in predictors.items() if not p["reference"]]
+    refs = [(n, p) for n, p in predictors.items() if p["reference"]]
+    lines = ["# Depth evaluation", "",
+             f"Protocol **{s['protocol']}**, {s['frames']} frames in {len(s['sequences'])} sequence(s) of "
+             f"`{s['dataset']}`.", "", "## Settings", "", "| setting | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in describe(settings)]
+    lines += ["", "## Results", ""]
+    lines += metric_table(methods, columns, ["algorithm"])
+    if refs:
+        lines += ["", "Reference predictors (not ranked):", ""] + metric_table(refs, columns, ["reference"], bold=False)
+    lines += [""] + _units_note(columns, settings)
+    factors = [(n, p["alignment_factors"]) for n, p in predictors.items() if p["alignment_factors"]]
+    if factors:
+        lines += ["", "Alignment scale factors: " + "; ".join(
+            f"{n}: median {f['scale_median']:.4g}, std {f['scale_std']:.3g}" for n, f in factors) + "."]
+    lines += ["", "## Counts", "", "| algorithm | frames | frames without GT | frames without prediction | GT pixels "
+              "| predicted | scored | missing | density |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, p in predictors.items():
+        lines.append(f"| {name} | {p['frames']} | {p['frames_without_gt']} | {p['frames_without_prediction']} | "
+                     f"{p['gt_pixels']:,} | {p['predicted_pixels']:,} | {p['pixels']:,} | {p['invalid_estimates']:,} "
+                     f"| {_cell(p['density'])} |")
+    lines += ["", "## Per sequence", ""]
+    lines += metric_table([(f"{n} | {seq} | {v['frames']}", v) for n, p in predictors.items()
+                           for seq, v in p["sequences"].items()], columns, ["algorithm", "sequence", "frames"],
+                          bold=False)
+    if s["ranges"]:
+        lines += ["", "## Per GT depth range", ""]
+        lines += metric_table([(f"{n} | {r} | {v['gt_pixels']:,}", v) for n, p in predictors.items()
+                               for r, v in p["ranges"].items()], columns, ["algorithm", "GT depth (m)", "GT pixels"],
+                              bold=False)
+    lines += ["", "## Plots", "", "Data of every plot in the CSV file of the same name (error maps: "
+              "`error_map_<algorithm>.csv`).", ""] + [f"![{p.stem}]({p.name})" for p in plot_paths]
+    return lines
+
+
+def _units_note(columns: list[str], settings: Settings) -> list[str]:
+    pooled = [k for k in columns if METRICS[k][2] == "pooled" and k != "density"]
+    image = [k for k in columns if METRICS[k][2] == "image"]
+    parts = ["density: share of the GT pixels with a valid prediction (finite, > 0)."]
+    if pooled:
+        parts.append(f"Pooled over every scored pixel of every frame: {', '.join(pooled)}.")
+    if image:
+        parts.append(f"Computed per image, then averaged over the images: {', '.join(image)}.")
+    if settings.invalid != "exclude":
+        parts.append("Threshold metrics (a1-a3, P_delta) count GT pixels without a prediction as misses.")
+    parts.append("Units in brackets (m: metres; %: percent; 1/km: inverse kilometres; 100 log: 100 x natural log); "
+                 "the others are ratios or shares. Formulas: docs/metrics.md.")
+    return [" ".join(parts)]

@@ -1,0 +1,196 @@
+"""Running an evaluation over the frames, in this process or in worker processes.
+
+The frames are cut into chunks of consecutive frames; a worker scores a chunk for every predictor
+(each ground-truth map is read once) and sends back small per-chunk accumulators, which are merged
+in frame order. At most two chunks per worker are in flight, so memory does not grow with the
+number of frames. Workers are spawned (not forked) and report nothing themselves: what they notice
+travels back with the results, and a UserError raised in a worker reaches the caller unchanged.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+from rdc.eval.align import SequenceFit
+from rdc.eval.inputs import Prediction, load_gt
+from rdc.eval.metrics import Accumulator, prepare_frame
+from rdc.eval.protocols import Settings
+
+FRAMES_PER_WORKER = 16  # fewer frames than this per worker: not worth a process
+MAX_CHUNK = 32
+
+
+@dataclass
+class Job:
+    dataset: Path
+    predictions: dict  # name -> (path, interpolation)
+    settings: Settings
+    fpv: dict
+    prescales: dict  # name -> {frame: odometry factor}
+    map_shape: tuple
+
+
+_STATE: dict = {}
+
+
+def _init(job: Job) -> None:
+    _STATE["job"] = job
+    _STATE["preds"] = {name: Prediction(name, path, interpolation)
+                       for name, (path, interpolation) in job.predictions.items()}
+
+
+def _frames(chunk):
+    """(index, frame, gt, {name: prediction}) of each frame of a chunk."""
+    job, preds = _STATE["job"], _STATE["preds"]
+    for index, frame in chunk:
+        gt = load_gt(job.dataset, frame)
+        yield index, frame, gt, {name: pred.load(frame, gt.shape) for name, pred in preds.items()}
+
+
+def _prescale(job: Job, name: str, frame: str) -> float:
+    factor = job.prescales.get(name, {}).get(frame, 1.0)
+    return factor if factor > 0 and factor < float("inf") else 1.0
+
+
+def score_chunk(task) -> tuple[dict, dict]:
+    """Accumulators of one chunk for every predictor, and the prediction sizes that were resized."""
+    chunk, fitted = task
+    job = _STATE["job"]
+    accumulators = {name: Accumulator(settings=job.settings, map_shape=job.map_shape) for name in job.predictions}
+    for index, frame, gt, estimates in _frames(chunk):
+        sequence = frame.split("/")[0]
+        for name, est in estimates.items():
+            fit = fitted.get(name, {}).get(sequence) if fitted else None
+            accumulators[name].add(gt, est, job.fpv.get(frame), prescale=_prescale(job, name, frame), fitted=fit,
+                                   name=frame, index=index)
+    resized = {name: pred.resized_from for name, pred in _STATE["preds"].items() if pred.resized_from}
+    return accumulators, resized
+
+
+def fit_chunk(task) -> dict:
+    """{name: {sequence: SequenceFit}} of one chunk: the sums (middle is None) or the low-bits
+    histograms of the middle bins {name: {sequence: bins}}."""
+    chunk, middle = task
+    job = _STATE["job"]
+    fits: dict = {name: {} for name in job.predictions}
+    for _, frame, gt, estimates in _frames(chunk):
+        sequence = frame.split("/")[0]
+        for name, est in estimates.items():
+            gt_, _, scored, window, limits = prepare_frame(gt, est, job.settings)
+            fit = fits[name].setdefault(sequence, SequenceFit(job.settings.align))
+            if middle is None:
+                fit.add_sums(gt_, scored, window, limits)
+            else:
+                fit.add_low(gt_, scored, window, limits, middle[name].get(sequence, ()))
+    return fits
+
+
+def chunks(frames: list[str], workers: int) -> list[list[tuple[int, str]]]:
+    size = max(1, min(MAX_CHUNK, -(-len(frames) // (4 * workers))))
+    indexed = list(enumerate(frames))
+    return [indexed[i:i + size] for i in range(0, len(indexed), size)]
+
+
+def auto_workers(frames: int, requested: int | None = None) -> int:
+    """requested (0 or None: the CPUs this process may use, at most 8), never more than one per
+    FRAMES_PER_WORKER frames."""
+    if not requested:
+        requested = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1, 8)
+    return max(1, min(requested, frames // FRAMES_PER_WORKER))
+
+
+class Workers:
+    """In-process (count 1) or a pool of spawned processes; map() yields results in task order."""
+
+    def __init__(self, count: int, job: Job):
+        self.count, self.job, self.pool = count, job, None
+
+    def __enter__(self):
+        if self.count > 1:
+            self.pool = multiprocessing.get_context("spawn").Pool(self.count, _init, (self.job,))
+        else:
+            _init(self.job)
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if self.pool is not None:
+            if exc_type is None:
+                self.pool.close()
+            else:
+                self.pool.terminate()
+            self.pool.join()
+        _STATE.clear()
+
+    def map(self, func, tasks):
+        if self.pool is None:
+            yield from map(func, tasks)
+            return
+        pending = deque()
+        for task in tasks:
+            pending.append(self.pool.apply_async(func, (task,)))
+            if len(pending) >= 2 * self.count:
+                yield pending.popleft().get()
+        while pending:
+            yield pending.popleft().get()
+
+
+def fit_sequences(workers: Workers, frame_chunks: list) -> dict:
+    """{name: {sequence: (mode, k, t)}}: the alignment fitted on each sequence's valid pairs."""
+    fits = _merge_fits(workers.map(fit_chunk, [(chunk, None) for chunk in frame_chunks]))
+    if workers.job.settings.align == "median":
+        middle = {name: {seq: fit.middle_bins() for seq, fit in by_seq.items()} for name, by_seq in fits.items()}
+        lows = _merge_fits(workers.map(fit_chunk, [(chunk, middle) for chunk in frame_chunks]))
+        for name, by_seq in lows.items():
+            for seq, fit in by_seq.items():
+                fits[name][seq].low = fit.low
+    return {name: {seq: fit.factors() for seq, fit in by_seq.items()} for name, by_seq in fits.items()}
+
+
+def _merge_fits(results) -> dict:
+    merged: dict = {}
+    for fits in results:
+        for name, by_seq in fits.items():
+            for seq, fit in by_seq.items():
+                target = merged.setdefault(name, {}).get(seq)
+                if target is None:
+                    merged[name][seq] = fit
+                else:
+                    target.merge(fit)
+    return merged
+
+
+class Sized:
+    """An iterator with a length (for progress bars)."""
+
+    def __init__(self, iterator, length: int):
+        self.iterator, self.length = iterator, length
+
+    def __len__(self):
+        return self.length
+
+    def __iter__(self):
+        return iter(self.iterator)
+
+
+def score(workers: Workers, frame_chunks: list, fitted: dict, progress=None) -> tuple[dict, dict]:
+    """Merged accumulators {name: Accumulator} and {name: resized-from shape}."""
+    job = workers.job
+    merged = {name: Accumulator(settings=job.settings, map_shape=job.map_shape) for name in job.predictions}
+    resized: dict = {}
+
+    def completed():
+        results = workers.map(score_chunk, [(chunk, fitted) for chunk in frame_chunks])
+        for chunk, (accumulators, sizes) in zip(frame_chunks, results):
+            for name, acc in accumulators.items():
+                merged[name].merge(acc)
+            resized.update(sizes)
+            yield from (frame for _, frame in chunk)
+
+    frames = Sized(completed(), sum(len(c) for c in frame_chunks))
+    for _ in (progress(frames) if progress else frames):
+        pass
+    return merged, resized
