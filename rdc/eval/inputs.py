@@ -36,6 +36,9 @@ def dataset_frames(dataset: Path, list_file: Path | None) -> list[str]:
 
 
 def _load_npy(path: Path) -> np.ndarray:
+    with open(path, "rb") as f:
+        if f.read(6) != b"\x93NUMPY":
+            raise UserError(f"{path}: not a readable .npy file (no .npy header)")
     try:
         array = np.load(path, allow_pickle=False)
     except Exception as exc:  # any unreadable file: its name and the reason, one line
