@@ -181,9 +181,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--protocol", choices=("rdc", "kitti", "monodepth2", "eigen"), default="rdc",
                     help="defaults of depth range, crop, alignment, missing predictions and metric table "
                          "(docs/metrics.md); every option below overrides them")
-    ev.add_argument("--min-depth", type=float, default=None, help="GT counts where min < gt < max (m)")
-    ev.add_argument("--max-depth", type=float, default=None)
-    ev.add_argument("--crop", choices=("none", "garg", "eigen"), default=None)
+    ev.add_argument("--min-depth", type=float, default=None,
+                    help="GT counts where min < gt < max (m); default: the protocol's")
+    ev.add_argument("--max-depth", type=float, default=None, help="see --min-depth")
+    ev.add_argument("--crop", choices=("none", "garg", "eigen"), default=None,
+                    help="garg: rows 0.408-0.992 h, columns 0.036-0.964 w (monodepth2's Eigen split); "
+                         "eigen: rows 0.332-0.914 h (Eigen et al., BTS)")
     ev.add_argument("--align", choices=("none", "median", "scale", "scale-shift"), default=None,
                     help="median: median(gt) / median(pred); scale: least squares in depth; scale-shift: "
                          "least squares in disparity")

@@ -3,14 +3,18 @@
 The frames are cut into chunks of consecutive frames; a worker scores a chunk for every predictor
 (each ground-truth map is read once) and sends back small per-chunk accumulators, which are merged
 in frame order. At most two chunks per worker are in flight, so memory does not grow with the
-number of frames. Workers are spawned (not forked) and report nothing themselves: what they notice
-travels back with the results, and a UserError raised in a worker reaches the caller unchanged.
+number of frames. Workers are forked when this process runs a single thread (Linux: they start at
+once, with everything imported and compiled), spawned otherwise; they report nothing themselves:
+what they notice travels back with the results, and a UserError raised in a worker reaches the
+caller unchanged.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
+import threading
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +25,7 @@ from rdc.eval.metrics import Accumulator, prepare_frame
 from rdc.eval.protocols import Settings
 
 FRAMES_PER_WORKER = 16  # fewer frames than this per worker: not worth a process
-MAX_CHUNK = 32
+MAX_CHUNK = 128  # frames per task: a task sends back its histograms and error map (~8 MB at 1242x375)
 
 
 @dataclass
@@ -104,14 +108,16 @@ def auto_workers(frames: int, requested: int | None = None) -> int:
 
 
 class Workers:
-    """In-process (count 1) or a pool of spawned processes; map() yields results in task order."""
+    """In-process (count 1) or a pool of processes; map() yields results in task order."""
 
     def __init__(self, count: int, job: Job):
         self.count, self.job, self.pool = count, job, None
 
     def __enter__(self):
         if self.count > 1:
-            self.pool = multiprocessing.get_context("spawn").Pool(self.count, _init, (self.job,))
+            safe_fork = sys.platform == "linux" and threading.active_count() == 1
+            context = multiprocessing.get_context("fork" if safe_fork else "spawn")
+            self.pool = context.Pool(self.count, _init, (self.job,))
         else:
             _init(self.job)
         return self

@@ -22,16 +22,17 @@ LOG_DELTAS = tuple(math.log(delta) for delta in DELTAS)
 # Histograms: bin 0 is the underflow, the last bin the overflow (nothing is clipped into an edge bin).
 LOG_RATIO_RANGE = (-3.0, 3.0)  # d = log(est / gt), natural log: est / gt from 0.05 to 20
 LOG_RATIO_BINS = 3000
-REL_LOG10_RANGE = (-4.0, 4.0)  # relative error |est - gt| / gt from 1e-4 to 1e4, log-spaced
-REL_PER_DECADE = 200
-REL_BINS = int((REL_LOG10_RANGE[1] - REL_LOG10_RANGE[0]) * REL_PER_DECADE)
+# Relative error |est - gt| / gt from 2^-14 (6.1e-5) to 2^14 (16384): 64 equal bins per octave (width
+# 0.8-1.6 % of the value), indexed from the float's exponent and mantissa (math.frexp, no logarithm).
+REL_OCTAVES = (-14, 14)
+REL_PER_OCTAVE = 64
+REL_BINS = (REL_OCTAVES[1] - REL_OCTAVES[0]) * REL_PER_OCTAVE
 
 ALIGN_NONE, ALIGN_SCALE, ALIGN_SCALE_SHIFT = 0, 1, 2
 
 _LR_LO = LOG_RATIO_RANGE[0]
 _LR_SCALE = LOG_RATIO_BINS / (LOG_RATIO_RANGE[1] - LOG_RATIO_RANGE[0])
-_REL_MIN = 10.0 ** REL_LOG10_RANGE[0]
-_REL_LO = REL_LOG10_RANGE[0]
+_REL_MIN = 2.0 ** REL_OCTAVES[0]
 _T1, _T2, _T3 = DELTAS
 _L1, _L2, _L3 = LOG_DELTAS
 
@@ -51,7 +52,9 @@ def _bin(x, lo, scale, bins):
 def _rel_bin(rel):
     if rel < _REL_MIN:
         return 0
-    return _bin(math.log10(rel), _REL_LO, REL_PER_DECADE, REL_BINS)
+    mantissa, exponent = math.frexp(rel)  # rel = mantissa 2^exponent, 0.5 <= mantissa < 1
+    b = 1 + (exponent - 1 - REL_OCTAVES[0]) * REL_PER_OCTAVE + int((mantissa - 0.5) * (2 * REL_PER_OCTAVE))
+    return b if b <= REL_BINS else REL_BINS + 1
 
 
 @numba.njit(cache=True, nogil=True)

@@ -16,11 +16,11 @@ import numpy as np
 
 from rdc.eval import kernels as K
 from rdc.eval.align import fit_image
-from rdc.eval.kernels import DELTAS, LOG_RATIO_BINS, LOG_RATIO_RANGE, REL_BINS, REL_LOG10_RANGE, REL_PER_DECADE
+from rdc.eval.kernels import DELTAS, LOG_RATIO_BINS, LOG_RATIO_RANGE, REL_BINS, REL_OCTAVES, REL_PER_OCTAVE
 from rdc.eval.protocols import Settings, crop_window
 
 __all__ = ["Accumulator", "DELTAS", "LOG_RATIO_BINS", "LOG_RATIO_RANGE", "LOWER_IS_BETTER", "METRICS",
-           "REL_PER_DECADE", "histogram_quantiles", "rel_bin_edges", "scores"]
+           "REL_PER_OCTAVE", "histogram_quantiles", "rel_bin_edges", "scores"]
 
 # key: (unit, lower is better, how it is averaged)
 METRICS = {
@@ -97,9 +97,10 @@ def depth_axis_range(settings: Settings) -> tuple[float, float]:
 
 
 def rel_bin_edges() -> np.ndarray:
-    """Edges of the relative-error bins, underflow [0, 1e-4) and overflow [1e4, inf) included."""
-    inner = 10.0 ** np.linspace(*REL_LOG10_RANGE, REL_BINS + 1)
-    return np.concatenate([[0.0], inner, [np.inf]])
+    """Edges of the relative-error bins, underflow [0, 2^-14) and overflow [2^14, inf) included."""
+    octaves = 2.0 ** np.arange(*REL_OCTAVES)
+    inner = (octaves[:, None] * (1 + np.arange(REL_PER_OCTAVE) / REL_PER_OCTAVE)).ravel()
+    return np.concatenate([[0.0], inner, [2.0 ** REL_OCTAVES[1], np.inf]])
 
 
 class Accumulator:
@@ -210,8 +211,8 @@ def prepare_frame(gt: np.ndarray, est: np.ndarray, settings: Settings):
 
 def histogram_quantiles(table: np.ndarray, quantiles=(0.25, 0.5, 0.75)) -> np.ndarray:
     """(rows, len(quantiles)) relative-error quantiles per row of a (rows, REL_BINS + 2) histogram,
-    interpolated inside the bin (log-linearly; linearly in the underflow bin [0, 1e-4)); inf when the
-    quantile lies in the overflow bin (>= 1e4); NaN for empty rows."""
+    interpolated linearly inside the bin; inf when the quantile lies in the overflow bin (>= 2^14);
+    NaN for empty rows."""
     edges = rel_bin_edges()
     out = np.full((len(table), len(quantiles)), np.nan)
     for row, row_counts in enumerate(table):
@@ -230,6 +231,4 @@ def histogram_quantiles(table: np.ndarray, quantiles=(0.25, 0.5, 0.75)) -> np.nd
 
 
 def _within_bin(lo: float, hi: float, frac: float) -> float:
-    if not np.isfinite(hi):
-        return np.inf
-    return lo + frac * (hi - lo) if lo == 0 else lo * (hi / lo) ** frac
+    return lo + frac * (hi - lo) if np.isfinite(hi) else np.inf

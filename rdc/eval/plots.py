@@ -22,7 +22,7 @@ from rdc.eval.kernels import DELTAS, LOG_RATIO_BINS, LOG_RATIO_RANGE
 from rdc.eval.metrics import histogram_quantiles, prepare_frame
 from rdc.plotting import pyplot
 
-REL_FLOOR, REL_CEIL = 1e-4, 1e4  # the relative-error histogram's under- and overflow edges
+REL_FLOOR, REL_CEIL = 2.0 ** K.REL_OCTAVES[0], 2.0 ** K.REL_OCTAVES[1]  # the histogram's under- and overflow edges
 
 
 def write_csv(path: Path, header: list[str], rows) -> None:
@@ -299,7 +299,7 @@ def plot_samples(out: Path, dataset: Path, frames: list[str], preds: dict, setti
             ax.axis("off")
         rows.append((frame, float(vmin), float(vmax), splat))
     path = out / "samples.png"
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=72)
     plt.close(fig)
     write_csv(out / "samples.csv", ["frame", "depth_min_m", "depth_max_m", "gt_splat_px"], rows)
     return path
