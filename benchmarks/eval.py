@@ -6,7 +6,11 @@ synthetic set of frames (default 1000 at 1242x375, 30 % of the pixels with GT), 
 "before" is the accumulator rdc eval had until issue 16 (copied below, `BaselineAccumulator`), fed
 frame by frame in one process as its evaluate() did, without writing its report; "after" is today's
 `evaluate()` end to end, report and plots included, in one process and with --workers processes.
-Each runs in a fresh process of its own, so that its peak RSS is its own. With --distinct below
+Each runs in a fresh process of its own, so that its peak RSS is its own. CPU seconds: the process's
+own and, for the workers (forked from a fork server, not children of the process), the CPU time each
+spends on its tasks (their start-up and the fork server's one import are not counted). Peak RSS of
+a parallel run: main process + each worker + the fork server (an upper bound: shared pages count once
+per process). With --distinct below
 --frames, that many distinct frames are written and listed again and again (test_files.txt) up to
 --frames: the streaming evaluation does the same work and keeps the same state per frame, without
 10k frames on disk (10000 frames: the < 2 GB RSS check; --skip-baseline to spare the slow path).
@@ -143,19 +147,36 @@ def run_baseline(root: Path) -> dict:
 
 
 def run_new(root: Path, workers: int) -> dict:
+    import json
+
     from rdc.eval.report import evaluate
 
     start = _usage()
-    summary = evaluate(root / "gt", {"pred": root / "pred"}, root / f"report{workers}", root / "test_files.txt",
-                       workers=workers)
-    return _measure(start, summary["pred"]["MRE"])
+    out = root / f"report{workers}"
+    summary = evaluate(root / "gt", {"pred": root / "pred"}, out, root / "test_files.txt", workers=workers)
+    # workers come from a fork server, not from this process: their CPU time and peak RSS are what they
+    # report; the fork server's own peak RSS is read from /proc (CPU: its one import, not counted)
+    run = json.loads((out / "summary.json").read_text())["run"]
+    return _measure(start, summary["pred"]["MRE"], run.get("worker_cpu_s", 0.0), run.get("worker_peak_rss_mb", 0.0),
+                    _fork_server_rss_mb())
 
 
-def _measure(start, mre: float) -> dict:
+def _fork_server_rss_mb() -> float:
+    from multiprocessing import forkserver
+
+    pid = getattr(forkserver._forkserver, "_forkserver_pid", None)
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+        return next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmHWM")) / 1024
+    except (OSError, StopIteration, ValueError):
+        return 0.0
+
+
+def _measure(start, mre: float, worker_cpu_s: float = 0.0, worker_rss_mb: float = 0.0, server_rss_mb: float = 0.0):
     end = _usage()
-    return {"wall_s": end[0] - start[0], "cpu_s": (end[1] - start[1]) + (end[2] - start[2]), "mre": mre,
-            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "worker_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
+    return {"wall_s": end[0] - start[0], "cpu_s": (end[1] - start[1]) + (end[2] - start[2]) + worker_cpu_s,
+            "mre": mre, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "worker_rss_mb": worker_rss_mb, "server_rss_mb": server_rss_mb}
 
 
 def _child(connection, func, args) -> None:
@@ -174,8 +195,11 @@ def in_fresh_process(func, *args) -> dict:
     return result
 
 
-def report(label: str, result: dict, pixels: int, processes: int) -> str:
-    rss = result["rss_mb"] + (processes * result["worker_rss_mb"] if processes > 1 else 0)
+def report(label: str, result: dict, pixels: int, workers: int) -> str:
+    """One line; peak RSS: the sum of the main process's, every worker's and the fork server's peaks
+    (an upper bound: pages they share count once per process)."""
+    processes = 1 + (workers + 1 if workers > 1 else 0)
+    rss = result["rss_mb"] + (workers * result["worker_rss_mb"] + result["server_rss_mb"] if workers > 1 else 0)
     return (f"{label:<26} {result['wall_s']:7.2f} s wall {pixels / result['wall_s'] / 1e6:7.2f} M px/s   "
             f"{result['cpu_s']:7.2f} CPU s {pixels / result['cpu_s'] / 1e6:7.2f} M px/CPU s   "
             f"peak RSS {rss:6.0f} MB ({processes} process{'es' if processes > 1 else ''})   MRE {result['mre']:.6f}")
@@ -202,7 +226,7 @@ def main() -> None:
         print(report("after (1 process)", results["after1"], pixels, 1), flush=True)
         if args.workers > 1:
             results["afterN"] = in_fresh_process(run_new, root, args.workers)
-            print(report(f"after ({args.workers} workers)", results["afterN"], pixels, args.workers + 1), flush=True)
+            print(report(f"after ({args.workers} workers)", results["afterN"], pixels, args.workers), flush=True)
     if "before" in results:
         before = results["before"]
         for key, label in (("after1", "1 process"), ("afterN", f"{args.workers} workers")):

@@ -3,22 +3,29 @@
 The frames are cut into chunks of consecutive frames; a worker scores a chunk for every predictor
 (each ground-truth map is read once) and sends back small per-chunk accumulators, which are merged
 in frame order. At most two chunks per worker are in flight, so memory does not grow with the
-number of frames. Workers are forked when this process runs a single thread (Linux: they start at
-once, with everything imported and compiled), spawned otherwise; they report nothing themselves:
-what they notice travels back with the results, and a UserError raised in a worker reaches the
-caller unchanged.
+number of frames.
+
+Workers come from a fork server where there is one (Linux, macOS): a clean process that imported
+this module once and forks each worker from it, so that workers start fast without inheriting
+this process's threads (a fork of a process whose OpenCV or OpenMP pools have run can hang);
+spawned elsewhere. They report nothing themselves: what they notice travels back with the
+results, a UserError raised in a worker reaches the caller unchanged, and a worker that cannot
+start or dies is a UserError, never a hang.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
-import sys
-import threading
+import resource
+import time
 from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
+from rdc.errors import UserError
 from rdc.eval.align import SequenceFit
 from rdc.eval.inputs import Prediction, load_gt
 from rdc.eval.metrics import Accumulator, prepare_frame
@@ -107,28 +114,39 @@ def auto_workers(frames: int, requested: int | None = None) -> int:
     return max(1, min(requested, frames // FRAMES_PER_WORKER))
 
 
+def _timed(func, task):
+    """func(task), the CPU seconds this worker spent on it and the worker's peak RSS (MB)."""
+    start = time.process_time()
+    result = func(task)
+    return result, time.process_time() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _context():
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload([__name__])
+        return context
+    return multiprocessing.get_context("spawn")
+
+
 class Workers:
     """In-process (count 1) or a pool of processes; map() yields results in task order."""
 
     def __init__(self, count: int, job: Job):
         self.count, self.job, self.pool = count, job, None
+        self.worker_cpu_s = 0.0  # CPU seconds of the workers' tasks (not their start-up)
+        self.worker_rss_mb = 0.0  # the largest peak RSS of a worker
 
     def __enter__(self):
         if self.count > 1:
-            safe_fork = sys.platform == "linux" and threading.active_count() == 1
-            context = multiprocessing.get_context("fork" if safe_fork else "spawn")
-            self.pool = context.Pool(self.count, _init, (self.job,))
+            self.pool = ProcessPoolExecutor(self.count, _context(), initializer=_init, initargs=(self.job,))
         else:
             _init(self.job)
         return self
 
     def __exit__(self, exc_type, exc, tb):
         if self.pool is not None:
-            if exc_type is None:
-                self.pool.close()
-            else:
-                self.pool.terminate()
-            self.pool.join()
+            self.pool.shutdown(wait=True, cancel_futures=exc_type is not None)
         _STATE.clear()
 
     def map(self, func, tasks):
@@ -136,12 +154,22 @@ class Workers:
             yield from map(func, tasks)
             return
         pending = deque()
-        for task in tasks:
-            pending.append(self.pool.apply_async(func, (task,)))
-            if len(pending) >= 2 * self.count:
-                yield pending.popleft().get()
-        while pending:
-            yield pending.popleft().get()
+        try:
+            for task in tasks:
+                pending.append(self.pool.submit(_timed, func, task))
+                if len(pending) >= 2 * self.count:
+                    yield self._result(pending.popleft())
+            while pending:
+                yield self._result(pending.popleft())
+        except BrokenProcessPool as exc:
+            raise UserError(f"rdc eval: a worker process stopped ({exc}); rerun with --workers 1") from None
+
+
+    def _result(self, future):
+        result, cpu_s, rss_mb = future.result()
+        self.worker_cpu_s += cpu_s
+        self.worker_rss_mb = max(self.worker_rss_mb, rss_mb)
+        return result
 
 
 def fit_sequences(workers: Workers, frame_chunks: list) -> dict:

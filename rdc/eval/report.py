@@ -59,6 +59,7 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
         per_sequence = settings.align_per == "sequence" and settings.align != "none"
         fitted = fit_sequences(pool, frame_chunks) if per_sequence else {}
         accumulators, resized = score(pool, frame_chunks, fitted, progress)
+    run = {"workers": count, "worker_cpu_s": pool.worker_cpu_s, "worker_peak_rss_mb": pool.worker_rss_mb}
     for name, shape in resized.items():
         gt_shape = job.map_shape
         log.warning(f"{name}: predictions of {shape[1]}x{shape[0]} resized to the ground truth's "
@@ -66,7 +67,7 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
     summary = {name: acc.summary() for name, acc in accumulators.items()}
     _warn_missing(summary, settings)
     out.mkdir(parents=True, exist_ok=True)
-    write_report(out, accumulators, settings, dataset, frames, preds, set(references), bool(job.fpv), fitted)
+    write_report(out, accumulators, settings, dataset, frames, preds, set(references), bool(job.fpv), fitted, run)
     return summary
 
 
@@ -105,7 +106,8 @@ def _clean(value):
     return value
 
 
-def report_data(accumulators: dict, settings: Settings, dataset: Path, frames: list[str], references: set) -> dict:
+def report_data(accumulators: dict, settings: Settings, dataset: Path, frames: list[str], references: set,
+                run: dict | None = None) -> dict:
     predictors = {}
     for name, acc in accumulators.items():
         predictors[name] = {**acc.summary(), "reference": name in references,
@@ -114,12 +116,12 @@ def report_data(accumulators: dict, settings: Settings, dataset: Path, frames: l
     sequences = sorted({f.split("/")[0] for f in frames})
     return {"settings": {**settings.as_dict(), "dataset": str(dataset), "frames": len(frames),
                          "sequences": sequences, "columns": ["density", *settings.columns]},
-            "predictors": predictors}
+            "predictors": predictors, "run": run or {}}
 
 
 def write_report(out: Path, accumulators: dict, settings: Settings, dataset: Path, frames: list[str], preds: dict,
-                 references: set, with_fpv: bool, fitted: dict | None = None) -> None:
-    data = report_data(accumulators, settings, dataset, frames, references)
+                 references: set, with_fpv: bool, fitted: dict | None = None, run: dict | None = None) -> None:
+    data = report_data(accumulators, settings, dataset, frames, references, run)
     (out / "summary.json").write_text(json.dumps(_clean(data), indent=2))
     paths = [plots.plot_error_vs_depth(out, accumulators, "gt", "ground-truth depth (m)"),
              plots.plot_error_vs_depth(out, accumulators, "est", "predicted depth (m), as scored"),
