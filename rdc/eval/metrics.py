@@ -73,10 +73,13 @@ def image_metrics(rows: np.ndarray, invalid: str) -> dict:
 
 
 def counts(rows: np.ndarray) -> dict:
-    total = rows.sum(0) if len(rows) else np.zeros(len(K.STATS))
-    n_gt, n_pred, n = (int(total[i]) for i in (K.N_GT, K.N_PRED, K.N))
-    return {"frames": len(rows), "frames_without_gt": int((rows[:, K.N_GT] == 0).sum()) if len(rows) else 0,
-            "frames_without_prediction": int(((rows[:, K.N_GT] > 0) & (rows[:, K.N] == 0)).sum()) if len(rows) else 0,
+    """Frames and pixels of (frames, len(STATS)) rows: predicted_pixels are the GT pixels with a valid
+    prediction as given, pixels the scored ones (more under the KITTI fill), invalid_estimates the
+    GT pixels without a valid prediction as given."""
+    n_gt, n_pred, n = (int(rows[:, i].sum()) for i in (K.N_GT, K.N_PRED, K.N))
+    has_gt = rows[:, K.N_GT] > 0
+    return {"frames": len(rows), "frames_without_gt": int((~has_gt).sum()),
+            "frames_without_prediction": int((has_gt & (rows[:, K.N] == 0)).sum()),
             "gt_pixels": n_gt, "predicted_pixels": n_pred, "pixels": n, "invalid_estimates": n_gt - n_pred,
             "density": n_pred / n_gt if n_gt else math.nan}
 
