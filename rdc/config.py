@@ -87,6 +87,8 @@ SCHEMA: dict[str, Any] = {
         "mapper": _opt("incremental", str, "COLMAP mapper", choices=("incremental", "global")),
         "max_image_size": _opt(1600, int, "images are downscaled to this size for SIFT", min=100),
         "max_num_features": _opt(8192, int, "SIFT features per image", min=100),
+        "min_keypoints": _opt(1000, int, "a camera whose images give fewer SIFT keypoints at COLMAP's "
+                              "default threshold is extracted with a lower one (weak texture)", min=0),
         "min_model_size": _opt(10, int, "models with fewer images are reported as failed", min=3),
         "final_bundle_adjustment": _opt(True, bool, "a global bundle adjustment of the largest model"),
         "refine_principal_point": _opt(True, bool, "let the final bundle adjustment refine principal "
@@ -116,8 +118,24 @@ SCHEMA: dict[str, Any] = {
     },
     "register_lidar": {
         "manual_matrix": _opt(None, str, "a 4x4 text file (CloudCompare) or MeshLab .mlp taking the "
-                              "reconstruction onto the cloud; replaces the automatic registration",
-                              nullable=True, is_path=True),
+                              "reconstruction onto the cloud: the start of the refinement (or used as given "
+                              "with refine: false)", nullable=True, is_path=True),
+        "refine": _opt(True, bool, "refine a manual_matrix (ICP, then the photos against the rendered scan)"),
+        "accept_weak": _opt(False, bool, "go on when the photos do not confirm the registration (the verdict "
+                            "stays weak in the reports and the export)"),
+        "verify_photos": _opt(30, int, "registered images (spread over the model) matched against the scan "
+                              "rendered at their pose, to refine and to judge the registration", min=2),
+        "verify_max_error_px": _opt(3.0, float, "a photo confirms the registration when the scan, placed by "
+                                    "the registration fitted on the other photos, lies this close to where "
+                                    "the photo sees it (median, pixels at up to 1024 px)", min=0.1),
+        "verify_min_photos": _opt(3, int, "photos that must confirm the registration", min=1),
+        "verify_min_share": _opt(0.5, float, "share of the photos that match the scan that must confirm it",
+                                 min=0.0, max=1.0),
+        "verify_min_inliers": _opt(20, int, "photo-to-scan correspondences (PnP inliers) a photo needs to count",
+                                   min=6),
+        "pnp_max_error_px": _opt(3.0, float, "RANSAC threshold of the photo-to-scan poses", min=0.1),
+        "icp_min_points": _opt(500, int, "the ICP runs only when the reconstruction has this many reliable "
+                               "points (fewer: the photos alone register it)", min=20),
         "initial_distance_m": _opt(2.0, float, "first ICP correspondence distance (georegistration error)",
                                    min=1e-3),
         "final_distance_m": _opt(0.02, float, "last point-to-plane ICP distance (2-3x the cloud noise)",
@@ -135,7 +153,11 @@ SCHEMA: dict[str, Any] = {
                                      "the ratio of robust top-view extents"),
         "global_yaw_step_deg": _opt(10.0, float, "global search: yaw step around the up direction", min=0.5,
                                     max=90.0),
-        "global_candidates": _opt(5, int, "global search: best hypotheses refined by the ICP", min=1),
+        "global_candidates": _opt(5, int, "global search: best hypotheses kept per pair of up directions", min=1),
+        "global_photos": _opt(8, int, "global search: photos that judge each hypothesis", min=2),
+        "global_hypotheses": _opt(12, int, "global search: hypotheses refined and judged by the photos", min=1),
+        "global_min_margin": _opt(0.2, float, "global search: the best hypothesis must have this share more "
+                                  "photo correspondences than any different one", min=0.0, max=1.0),
     },
     "occlusion_mesh": {
         "mesh_resolution_m": _opt(0.0, float, "cloud subsampling for the mesh (0: twice the median spacing)",

@@ -15,11 +15,39 @@ log = logging.getLogger("rdc.io.colmap")
 CPU = pycolmap.Device.cpu
 
 
-def extraction_options(max_image_size: int, max_num_features: int) -> pycolmap.FeatureExtractionOptions:
+DEFAULT_PEAK_THRESHOLD = pycolmap.FeatureExtractionOptions().sift.peak_threshold
+
+
+def extraction_options(max_image_size: int, max_num_features: int,
+                       peak_threshold: float = DEFAULT_PEAK_THRESHOLD) -> pycolmap.FeatureExtractionOptions:
     options = pycolmap.FeatureExtractionOptions()
     options.max_image_size = max_image_size
     options.sift.max_num_features = max_num_features
+    options.sift.peak_threshold = peak_threshold
     return options
+
+
+def choose_peak_threshold(image_root: Path, names: list[str], camera: dict,
+                          options: pycolmap.FeatureExtractionOptions, min_keypoints: int,
+                          scratch: Path, probes: int = 3) -> tuple[float, int]:
+    """(SIFT peak threshold, median keypoints of the probe images at COLMAP's default): the default unless a few
+    images of the group give fewer than `min_keypoints`, then a third of it, then a ninth (weakly
+    textured rooms: 60-800 keypoints at the default, 2,400-3,800 at a ninth)."""
+    probe = [names[i] for i in np.linspace(0, len(names) - 1, min(probes, len(names))).astype(int)]
+    threshold, medians = options.sift.peak_threshold, []
+    for attempt in range(3):
+        database = scratch / f"probe_{attempt}.db"
+        database.unlink(missing_ok=True)
+        trial = extraction_options(options.max_image_size, options.sift.max_num_features, threshold)
+        extract_camera_group(database, image_root, probe, camera, trial)
+        db = pycolmap.Database.open(str(database))
+        medians.append(int(np.median([db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()])))
+        db.close()
+        database.unlink()
+        if medians[-1] >= min_keypoints or attempt == 2:
+            break
+        threshold /= 3
+    return threshold, medians[0]
 
 
 def extract_camera_group(database: Path, image_root: Path, names: list[str], camera: dict,

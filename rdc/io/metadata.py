@@ -18,7 +18,7 @@ from rdc.io.geo import wgs84_to_projected
 log = logging.getLogger("rdc.io.metadata")
 
 COLUMNS = ["sequence", "frame", "name", "image", "time_us", "width", "height", "fps", "camera_model",
-           "camera_params", "x", "y", "z", "qw", "qx", "qy", "qz", "location_valid", "indoor",
+           "camera_params", "camera_mode", "x", "y", "z", "qw", "qx", "qy", "qz", "location_valid", "indoor",
            "no_groundtruth", "lowfps", "chunk"]
 
 # Column groups a user CSV may have; a group present in part is an error naming what is missing.
@@ -98,9 +98,10 @@ def write_table(path: Path, table: pd.DataFrame) -> None:
 
 def read_table(path: Path) -> pd.DataFrame:
     table = pd.read_csv(path, keep_default_na=True, dtype={"name": str, "camera_params": str,
-                                                           "camera_model": str, "sequence": str})
-    table["camera_params"] = table["camera_params"].fillna("")
-    table["camera_model"] = table["camera_model"].fillna("")
+                                                           "camera_model": str, "camera_mode": str,
+                                                           "sequence": str})
+    for column in ("camera_params", "camera_model", "camera_mode"):
+        table[column] = table[column].fillna("") if column in table else ""
     return table
 
 

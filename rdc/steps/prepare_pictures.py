@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from rdc.errors import UserError
+from rdc.io.cameras import known_camera_columns
 from rdc.io.exif import read_exif
 from rdc.io.metadata import local_positions, write_table
 from rdc.step import Context, Step
@@ -59,7 +60,7 @@ def _develop_raw(source: Path, target: Path) -> None:
 
 
 def group_table(group: str, images: list[Path], out_dir: Path, crs: str,
-                centroid: np.ndarray) -> pd.DataFrame:
+                centroid: np.ndarray, camera_yaml: Path) -> pd.DataFrame:
     rows = []
     for index, source in enumerate(images):
         name = source.stem
@@ -90,6 +91,7 @@ def group_table(group: str, images: list[Path], out_dir: Path, crs: str,
         table[column] = np.nan
     table["fps"] = 0.0
     table["camera_model"], table["camera_params"] = "", ""
+    known_camera_columns(table, camera_yaml)
     table["indoor"], table["no_groundtruth"], table["lowfps"], table["chunk"] = False, False, True, 0
     return table
 
@@ -101,7 +103,9 @@ def run(ctx: Context) -> None:
     for group, images in groups.items():
         group_dir = out / group
         group_dir.mkdir()
-        table = group_table(group, images, group_dir, ctx.config["crs"], centroid)
+        folder = ctx.input("Pictures") / group
+        camera_yaml = (folder if folder.is_dir() else ctx.input("Pictures")) / "camera.yaml"
+        table = group_table(group, images, group_dir, ctx.config["crs"], centroid, camera_yaml)
         write_table(group_dir / "metadata.csv", table)
         ctx.report[group] = {"photos": len(table), "located": int(table.location_valid.sum())}
         log.info(f"Pictures/{group}: {len(table)} photos, {int(table.location_valid.sum())} with GPS")

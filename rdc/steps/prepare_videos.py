@@ -15,6 +15,7 @@ import pandas as pd
 
 from rdc.config import section_hash
 from rdc.errors import UserError
+from rdc.io.cameras import known_camera_columns
 from rdc.io.metadata import read_user_metadata, write_table
 from rdc.io.video import VIDEO_SUFFIXES, extract_frames, frame_name, probe
 from rdc.step import Context, Step, unit_key
@@ -61,6 +62,9 @@ def metadata_table(video: Path, info: dict, no_gt: bool, section: dict, crs: str
     table.insert(3, "image", [f"videos/{video.stem}/frames/{name}.jpg" for name in names])
     table["width"], table["height"], table["fps"] = info["width"], info["height"], fps
     table["no_groundtruth"] = no_gt
+    known_camera_columns(table, video.with_name(f"{video.stem}.camera.yaml"))
+    if table.camera_mode.iloc[0] == "" and (table.camera_model != "").any():
+        table["camera_mode"] = ""  # intrinsics from the metadata CSV: sfm.known_intrinsics decides
     table["lowfps"] = False
     table.loc[lowfps_indices(n, fps, section["lowfps"]), "lowfps"] = True
     table["chunk"] = np.arange(n) // section["max_sequence_length"]
@@ -78,7 +82,9 @@ def run(ctx: Context) -> None:
     section_key = section_hash(ctx.config, ("prepare_videos", "crs"))
     for video, no_gt in videos:
         csv = video.with_name(f"{video.stem}_metadata.csv")
-        key = unit_key(digest(video), digest(csv), no_gt, section_key, centroid.tolist())
+        camera_yaml = video.with_name(f"{video.stem}.camera.yaml")
+        key = unit_key(digest(video), digest(csv), digest(camera_yaml),
+                       no_gt, section_key, centroid.tolist())
         if ctx.reuse("videos", video.stem, key):
             log.info(f"{video.name}: unchanged, frames kept")
             continue

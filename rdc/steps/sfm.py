@@ -16,7 +16,7 @@ import pycolmap
 from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
-from rdc.io.colmap import CPU, extract_camera_group, extraction_options, match_pairs, write_model
+from rdc.io.colmap import CPU, choose_peak_threshold, extract_camera_group, extraction_options, match_pairs, write_model
 from rdc.io.metadata import read_tables, sampled_videos_digest
 from rdc.step import Context, Step
 from rdc.workspace import remove_path
@@ -24,13 +24,17 @@ from rdc.workspace import remove_path
 log = logging.getLogger("rdc.sfm")
 
 
-def camera_for(rows: pd.DataFrame, default_model: str) -> dict:
-    """{'model', 'params'} of a sequence: from its metadata when known, else the config's model."""
+def camera_for(rows: pd.DataFrame, default_model: str, known_intrinsics: str) -> dict:
+    """{'model', 'params', 'known', 'fixed'} of a sequence: its camera.yaml or metadata intrinsics when
+    known (a camera.yaml says fixed or prior itself, metadata follow sfm.known_intrinsics), else the
+    config's model, started from the EXIF focal length where the photos have one (COLMAP reads it)."""
     known = rows[(rows.camera_model != "") & (rows.camera_params != "")]
     if len(known):
         params = ",".join(str(known.camera_params.iloc[0]).split())
-        return {"model": known.camera_model.iloc[0], "params": params, "known": True}
-    return {"model": default_model, "params": "", "known": False}
+        mode = known.camera_mode.iloc[0] if "camera_mode" in known else ""
+        return {"model": known.camera_model.iloc[0], "params": params, "known": True,
+                "fixed": (mode or known_intrinsics) == "fixed"}
+    return {"model": default_model, "params": "", "known": False, "fixed": False}
 
 
 def mask_for(ctx: Context, sequence: str, is_video: bool) -> Path | None:
@@ -86,20 +90,45 @@ def match(ctx: Context, database: Path, frames: pd.DataFrame, out: Path) -> str:
     return matcher
 
 
-def map_images(ctx: Context, database: Path, fixed_camera_ids: list[int], out: Path) -> dict:
+def map_images(ctx: Context, database: Path, fixed_camera_ids: set[int], out: Path, relaxed: bool = False) -> dict:
+    """The models COLMAP finds; `relaxed`: an initial pair with fewer inliers and a smaller
+    triangulation angle (weakly textured scenes where the default initialization finds none)."""
     section = ctx.section
     models_dir = out / "models"
+    remove_path(models_dir)
     models_dir.mkdir()
     if section["mapper"] == "global":
-        models = pycolmap.global_mapping(database, ctx.workspace.root, models_dir)
-    else:
-        options = pycolmap.IncrementalPipelineOptions()
-        options.min_model_size = min(section["min_model_size"], 3)
-        options.random_seed = section["seed"]
-        if fixed_camera_ids:
-            options.constant_cameras = fixed_camera_ids
-        models = pycolmap.incremental_mapping(database, ctx.workspace.root, models_dir, options=options)
-    return models
+        return pycolmap.global_mapping(database, ctx.workspace.root, models_dir)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.min_model_size = min(section["min_model_size"], 3)
+    options.random_seed = section["seed"]
+    if fixed_camera_ids:
+        options.constant_cameras = set(fixed_camera_ids)  # pycolmap 4 takes a set, not a list
+    if relaxed:
+        options.mapper.init_min_num_inliers = 30
+        options.mapper.init_min_tri_angle = 4.0
+        options.mapper.abs_pose_min_num_inliers = 15
+        options.min_num_matches = 10
+    return pycolmap.incremental_mapping(database, ctx.workspace.root, models_dir, options=options)
+
+
+def _largest_sizes(models: dict) -> list[tuple[int, int]]:
+    return sorted(((int(i), rec.num_reg_images()) for i, rec in models.items()), key=lambda x: -x[1])
+
+
+def final_bundle_adjustment(reconstruction: pycolmap.Reconstruction, fixed_camera_ids: set[int],
+                            refine_principal_point: bool) -> None:
+    """A global bundle adjustment; cameras with fixed known intrinsics stay as given."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_principal_point = refine_principal_point
+    options.print_summary = False
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in reconstruction.reg_image_ids():
+        config.add_image(image_id)
+    for camera_id in fixed_camera_ids & set(reconstruction.cameras):
+        config.set_constant_cam_intrinsics(camera_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+    pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve()
 
 
 def run(ctx: Context) -> None:
@@ -113,17 +142,34 @@ def run(ctx: Context) -> None:
     out = ctx.output("sfm", directory=True)
     database = out / "database.db"
     options = extraction_options(section["max_image_size"], section["max_num_features"])
-    fixed = []
+    fixed, thresholds = set(), {}
     for sequence, rows in ctx.progress(list(frames.groupby("sequence", sort=False)), "features", unit="camera"):
-        camera = camera_for(rows, section["camera_model"])
+        camera = camera_for(rows, section["camera_model"], section["known_intrinsics"])
         is_video = bool((rows.fps > 0).any())
-        extract_camera_group(database, ws, rows.image.tolist(), camera, options, mask_for(ctx, sequence, is_video))
-        if camera["known"] and section["known_intrinsics"] == "fixed":
-            fixed.append(_camera_id_of(database, rows.image.iloc[0]))
+        threshold, keypoints = choose_peak_threshold(ws, rows.image.tolist(), camera, options,
+                                                     section["min_keypoints"], out)
+        if threshold != options.sift.peak_threshold:
+            log.info(f"{sequence}: weak texture ({keypoints} SIFT keypoints per image at the default "
+                     f"threshold), extracting with peak threshold {threshold:.4g}")
+        thresholds[sequence] = threshold
+        group_options = extraction_options(section["max_image_size"], section["max_num_features"], threshold)
+        extract_camera_group(database, ws, rows.image.tolist(), camera, group_options,
+                             mask_for(ctx, sequence, is_video))
+        if camera["fixed"]:
+            fixed.add(_camera_id_of(database, rows.image.iloc[0]))
     matcher = match(ctx, database, frames, out)
     models = map_images(ctx, database, fixed, out)
-    sizes = sorted(((int(i), rec.num_reg_images()) for i, rec in models.items()), key=lambda x: -x[1])
-    if not sizes or sizes[0][1] < min(section["min_model_size"], len(frames)):
+    sizes = _largest_sizes(models)
+    relaxed = not sizes or sizes[0][1] < min(max(3, 0.8 * len(frames)), len(frames))
+    if relaxed:
+        log.info(f"the default initialization registered {sizes[0][1] if sizes else 0} of {len(frames)} "
+                 "images: mapping again with a relaxed initialization")
+        retry = map_images(ctx, database, fixed, out, relaxed=True)
+        if _largest_sizes(retry) and (not sizes or _largest_sizes(retry)[0][1] > sizes[0][1]):
+            models, sizes = retry, _largest_sizes(retry)
+        else:
+            relaxed = False
+    if not sizes or sizes[0][1] < min(section["min_model_size"], max(3, len(frames) // 2)):
         raise UserError(f"the reconstruction failed ({sizes[0][1] if sizes else 0} images registered of "
                         f"{len(frames)}): the frames may not overlap; try more photos, matcher exhaustive, "
                         "or a larger sample_frames.total_frames")
@@ -133,13 +179,12 @@ def run(ctx: Context) -> None:
         log.warning(f"the largest model holds {registered} of {len(frames)} images (other models: "
                     f"{[s for _, s in sizes[1:]]}); the scene may be cut in parts: add photos that link them")
     if section["final_bundle_adjustment"]:
-        options = pycolmap.BundleAdjustmentOptions()
-        options.refine_principal_point = section["refine_principal_point"]
-        options.print_summary = False
-        pycolmap.bundle_adjustment(best, options)
+        final_bundle_adjustment(best, fixed, section["refine_principal_point"])
     write_model(best, out / "model")
     remove_path(out / "models")
     report = {"images": len(frames), "registered": registered, "matcher": matcher,
+              "relaxed_initialization": relaxed, "fixed_cameras": sorted(fixed),
+              "sift_peak_threshold": thresholds,
               "models": [s for _, s in sizes], "points3D": best.num_points3D(),
               "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
               "not_registered": sorted(set(frames.image) - {best.image(i).name for i in best.reg_image_ids()})}
