@@ -50,7 +50,8 @@ def test_registration_from_gps_matches_the_truth(synth_small, synth_small_regist
     assert rotation < 0.1
     assert scale_error < 0.002
     report = json.loads((ws / "registration" / "report.json").read_text())
-    assert report["method"] == "icp_from_gps" and report["overlap_model_in_lidar"] > 0.8
+    assert report["method"] == "gps + refinement" and report["overlap_model_in_lidar"] > 0.8
+    assert report["verdict"]["status"] == "strong"
     assert (ws / "registration" / "report.png").stat().st_size > 20_000
     assert (ws / "registration" / "aligned.mlp").read_text().count("<MLMesh") == 2
 
@@ -113,7 +114,8 @@ def test_global_registration_recovers_a_random_similarity(synth_small, synth_sma
     from rdc.config import SCHEMA
     from rdc.geometry.cloud_ops import to_open3d
     from rdc.io.pointcloud import read_point_cloud
-    from rdc.steps.register_lidar import fine_registration, global_registration, model_points, up_from_cameras
+    from rdc.steps.register_lidar import (camera_ups, choose, global_registration, image_options, load_photos,
+                                          model_points, refine, scan_appearance)
 
     ws = Path(synth_small_registered["workspace"])
     rng = np.random.default_rng(seed)
@@ -123,12 +125,19 @@ def test_global_registration_recovers_a_random_similarity(synth_small, synth_sma
     original_points, _ = model_points(reconstruction)
     reconstruction.transform(pycolmap.Sim3d(moved.scale, pycolmap.Rotation3d(moved.rotation), moved.translation))
     source, _ = model_points(reconstruction)
-    cloud = to_open3d(read_point_cloud(ws / "lidar" / "cloud.ply").xyz)
+    scan_cloud = read_point_cloud(ws / "lidar" / "cloud.ply")
+    cloud = to_open3d(scan_cloud.xyz)
     spacing = json.loads((ws / "lidar" / "summary.json").read_text())["median_spacing_m"]
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(10 * spacing, 0.05), max_nn=30))
     section = {key: option.default for key, option in SCHEMA["register_lidar"].items()}
-    init = global_registration(source, up_from_cameras(reconstruction, source), cloud, section, spacing)
-    found = Sim3.from_matrix(fine_registration(source, cloud, init, section, spacing)[0]).compose(moved)
+    photos = load_photos(ws, reconstruction, section["verify_photos"])
+    scan = (scan_cloud.xyz, scan_appearance(scan_cloud), spacing)
+    init, search = global_registration(source, camera_ups(reconstruction, source), cloud, section, spacing, photos,
+                                       scan, image_options(section))
+    results = refine(source, cloud, init, section, spacing, photos, scan, image_options(section), {})
+    method, matrix, verdict, _, _ = choose(results, photos, scan, True, image_options(section))
+    assert verdict["status"] == "strong" and search["margin"] >= section["global_min_margin"]
+    found = Sim3.from_matrix(matrix).compose(moved)
     truth, _ = true_lidar_from_model(synth_small, ws)
     gps_path = Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
     centroid = original_points.mean(axis=0)

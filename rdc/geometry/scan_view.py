@@ -1,0 +1,116 @@
+"""The scan seen from a camera: its points splatted into a colour image and a depth map, the nearest
+point per pixel winning, with the points that leak through gaps between nearer points removed.
+
+What the image-to-scan registration matches photos against (ETH3D and LaMAR register images to the
+scan the same way: render it where the camera is thought to be, match, and pose the camera)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numba
+import numpy as np
+
+from rdc.geometry.camera import CameraModel
+
+
+@dataclass
+class ScanView:
+    image: np.ndarray  # (H, W, 3) uint8, grey where no point landed
+    depth_m: np.ndarray  # (H, W) float32, z in the camera frame; inf where no point landed
+    cam_from_world: np.ndarray  # 3x4
+    camera: CameraModel
+
+    @property
+    def covered(self) -> float:
+        return float(np.isfinite(self.depth_m).mean())
+
+    def points_at(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(world points (M, 3), mask (N,)) under `pixels` (N, 2), COLMAP pixel coordinates."""
+        ij = np.floor(pixels).astype(int)
+        inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < self.depth_m.shape[1]) & (ij[:, 1] < self.depth_m.shape[0])
+        depth = np.full(len(pixels), np.inf)
+        depth[inside] = self.depth_m[ij[inside, 1], ij[inside, 0]]
+        ok = np.isfinite(depth)
+        rays = np.asarray(self.camera.to_pycolmap().cam_from_img(np.asarray(pixels[ok], float)))
+        points_cam = np.concatenate([rays, np.ones((len(rays), 1))], axis=1) * depth[ok, None]
+        rotation, translation = self.cam_from_world[:, :3], self.cam_from_world[:, 3]
+        return (points_cam - translation) @ rotation, ok
+
+
+@numba.njit(cache=True)
+def _splat(columns, rows, depth, radius, width, height, zbuffer, winner):
+    for i in range(len(depth)):
+        c0, r0, z = columns[i], rows[i], depth[i]
+        for r in range(max(r0 - radius, 0), min(r0 + radius + 1, height)):
+            for c in range(max(c0 - radius, 0), min(c0 + radius + 1, width)):
+                if z < zbuffer[r, c]:
+                    zbuffer[r, c] = z
+                    winner[r, c] = i
+
+
+@numba.njit(cache=True)
+def _fill_holes(zbuffer, winner, reach):
+    """Empty pixels take the nearest point within `reach` pixels (the scan's gaps, not its edges:
+    a pixel fills only when points surround it on both sides along a row or a column)."""
+    height, width = zbuffer.shape
+    out_z, out_w = zbuffer.copy(), winner.copy()
+    for r in range(height):
+        for c in range(width):
+            if winner[r, c] >= 0:
+                continue
+            sides = 0
+            for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+                for k in range(1, reach + 1):
+                    rr, cc = r + dr * k, c + dc * k
+                    if 0 <= rr < height and 0 <= cc < width and winner[rr, cc] >= 0:
+                        sides += 1
+                        break
+            if sides < 3:
+                continue
+            best, best_d = -1, 1 << 30
+            for rr in range(max(r - reach, 0), min(r + reach + 1, height)):
+                for cc in range(max(c - reach, 0), min(c + reach + 1, width)):
+                    d = (rr - r) ** 2 + (cc - c) ** 2
+                    if winner[rr, cc] >= 0 and d < best_d:
+                        best, best_d = winner[rr, cc], d
+                        out_z[r, c] = zbuffer[rr, cc]
+            out_w[r, c] = best
+    return out_z, out_w
+
+
+def splat_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: int = 4) -> int:
+    """Half-size in pixels of a point's square so that neighbouring points touch at that depth."""
+    return int(np.clip(np.ceil(0.5 * focal_px * spacing_m / max(depth_m, 1e-6)), 0, max_radius))
+
+
+def render_scan(xyz: np.ndarray, rgb: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray,
+                spacing_m: float, leak_ratio: float = 0.05) -> ScanView:
+    """Splat the points in front of the camera; a pixel whose depth lies more than `leak_ratio`
+    behind the nearest depth around it is a point seen through a gap, and is emptied."""
+    rotation, translation = cam_from_world[:, :3], cam_from_world[:, 3]
+    points_cam = xyz @ rotation.T + translation
+    front = points_cam[:, 2] > 1e-3
+    points_cam, colours = points_cam[front], rgb[front]
+    pixels = camera.project(points_cam) if len(points_cam) else np.zeros((0, 2))
+    inside = ((pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < camera.width)
+              & (pixels[:, 1] < camera.height))
+    pixels, depth, colours = pixels[inside], points_cam[inside, 2], colours[inside]
+    zbuffer = np.full((camera.height, camera.width), np.inf, np.float32)
+    winner = np.full((camera.height, camera.width), -1, np.int64)
+    if len(depth):
+        focal = float(camera.calibration_matrix()[0, 0])
+        radius = splat_radius(spacing_m, focal, float(np.median(depth)))
+        _splat(pixels[:, 0].astype(np.int64), pixels[:, 1].astype(np.int64), depth.astype(np.float32),
+               radius, camera.width, camera.height, zbuffer, winner)
+        window = 2 * radius + 5
+        nearest = cv2.erode(zbuffer, np.ones((window, window), np.uint8))
+        with np.errstate(invalid="ignore"):
+            leaked = np.isfinite(zbuffer) & (zbuffer - nearest > leak_ratio * nearest)
+        zbuffer[leaked], winner[leaked] = np.inf, -1
+        zbuffer, winner = _fill_holes(zbuffer, winner, radius + 3)
+    image = np.full((camera.height, camera.width, 3), 127, np.uint8)
+    hit = winner >= 0
+    image[hit] = np.clip(colours[winner[hit]] * 255.0, 0, 255).astype(np.uint8)
+    return ScanView(image, zbuffer, np.asarray(cam_from_world, float)[:3], camera)
