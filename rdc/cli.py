@@ -216,7 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
     synth = sub.add_parser("synth", help="generate a synthetic scene with exact ground truth")
     _add_common(synth)
     synth.add_argument("--out", required=True, help="folder to write the scene into")
-    synth.add_argument("--preset", choices=("small", "medium"), default="small")
+    synth.add_argument("--preset", choices=("small", "medium", "indoor"), default="small",
+                       help="small/medium: an outdoor site with drone videos and GPS; indoor: a furnished room, "
+                            "handheld rolled cameras, weak-texture walls, a wrong EXIF focal, no GPS")
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--no-gps", action="store_true",
                        help="no position in the metadata nor the photos, the scan in a random similarity")

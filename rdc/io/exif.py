@@ -53,3 +53,12 @@ def gps_exif(latitude: float, longitude: float, altitude: float) -> Image.Exif:
                      3: "E" if longitude >= 0 else "W", 4: dms(longitude),
                      5: 0 if altitude >= 0 else 1, 6: abs(float(altitude))}
     return exif
+
+
+FOCAL_35MM = 0xA405
+
+
+def focal_exif(exif: Image.Exif, focal_35mm: float) -> Image.Exif:
+    """Add a 35 mm-equivalent focal length (what phones write, and what COLMAP starts from)."""
+    exif.get_ifd(EXIF_IFD)[FOCAL_35MM] = int(round(focal_35mm))
+    return exif

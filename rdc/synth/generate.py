@@ -23,7 +23,7 @@ from tqdm import tqdm
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.poses import camera_center, quaternion_wxyz, rigid_matrix
 from rdc.io.cameras import write_camera_yaml
-from rdc.io.exif import gps_exif
+from rdc.io.exif import focal_exif, gps_exif
 from rdc.io.geo import projected_to_wgs84
 from rdc.io.las import write_las
 from rdc.io.poses import write_poses_txt
@@ -32,7 +32,7 @@ from rdc.log import console_stream
 from rdc.synth import trajectories
 from rdc.synth.lidar_scan import scan
 from rdc.synth.render import Renderer
-from rdc.synth.scene import build_scene
+from rdc.synth.scene import ROOM_SIZE_M, build_room, build_scene
 
 log = logging.getLogger("rdc.synth")
 
@@ -43,6 +43,7 @@ TIME_ORIGIN_US = 1_765_600_000_000_000
 
 @dataclass(frozen=True)
 class Preset:
+    kind: str  # "site" (outdoor, drone and tripod) or "indoor" (a room, handheld, no GPS)
     photo_grid: int
     photo_orbit: int
     video_frames: int
@@ -52,11 +53,17 @@ class Preset:
 
 
 PRESETS = {
-    "small": Preset(photo_grid=4, photo_orbit=12, video_frames=60, fps=10.0, lidar_points=200_000,
+    "small": Preset(kind="site", photo_grid=4, photo_orbit=12, video_frames=60, fps=10.0, lidar_points=200_000,
                     sfm_frames=60),
-    "medium": Preset(photo_grid=5, photo_orbit=24, video_frames=240, fps=15.0, lidar_points=1_000_000,
+    "medium": Preset(kind="site", photo_grid=5, photo_orbit=24, video_frames=240, fps=15.0, lidar_points=1_000_000,
                      sfm_frames=110),
+    # photo_orbit: handheld photos; video_frames: one handheld video
+    "indoor": Preset(kind="indoor", photo_grid=0, photo_orbit=30, video_frames=60, fps=10.0,
+                     lidar_points=400_000, sfm_frames=60),
 }
+
+# The indoor scan: a tripod at three places in the room, furniture casting shadows behind it.
+INDOOR_STATIONS = ((-1.6, -0.7, 1.5), (1.7, 0.8, 1.6), (0.3, 1.9, 1.2))
 
 
 @dataclass(frozen=True)
@@ -66,6 +73,20 @@ class GpsNoise:
     white_m: float = 0.3
     vertical_factor: float = 1.5
     attitude_deg: float = 1.5
+
+
+def indoor_sequences(preset: Preset, rng: np.random.Generator) -> list[trajectories.Sequence]:
+    """Handheld photos whose EXIF focal length is 5-10 % off, and a handheld video."""
+    photo_camera = CameraModel("PINHOLE", 640, 480, (520.0, 520.0, 320.0, 240.0))
+    focal_error = rng.choice([-1, 1]) * rng.uniform(0.05, 0.10)
+    photos = trajectories.handheld_photos(preset.photo_orbit, rng, ROOM_SIZE_M)
+    phone_camera = CameraModel("OPENCV", 640, 480, (500.0, 502.0, 321.0, 238.0, -0.05, 0.01, 0.0003, -0.0002))
+    return [
+        trajectories.Sequence("phone_photos", "photos", photo_camera, [f"IMG_{i:04d}" for i in range(len(photos))],
+                              photos, exif_focal_35mm=520.0 / 640 * 36 * (1 + focal_error)),
+        trajectories.Sequence("walk", "video", phone_camera, [f"{i:06d}" for i in range(preset.video_frames)],
+                              trajectories.handheld_video(preset.video_frames, ROOM_SIZE_M), preset.fps),
+    ]
 
 
 def sequences_for(preset: Preset) -> list[trajectories.Sequence]:
@@ -153,6 +174,8 @@ def render_sequence(renderer: Renderer, seq: trajectories.Sequence, input_dir: P
         np.save(seq_dir / f"{name}.npy", depth_m)
         if writer is None:
             exif = gps_exif(*photo_gps[index]) if gps else Image.Exif()
+            if seq.exif_focal_35mm:
+                exif = focal_exif(exif, seq.exif_focal_35mm)
             Image.fromarray(image).save(image_dir / f"{name}.jpg", quality=95, exif=exif)
         else:
             writer.write_rgb(image)
@@ -167,9 +190,9 @@ def _scene_yaml(preset: Preset) -> str:
             + yaml.safe_dump(config, sort_keys=False))
 
 
-def random_similarity(rng: np.random.Generator) -> np.ndarray:
-    """lidar_from_scene of a scene without GPS: any rotation, scale 0.2-5, tens of metres away."""
-    scale = float(np.exp(rng.uniform(np.log(0.2), np.log(5.0))))
+def random_similarity(rng: np.random.Generator, scale_range=(0.2, 5.0)) -> np.ndarray:
+    """lidar_from_scene of a scene without GPS: any rotation, scale in `scale_range`, tens of metres away."""
+    scale = float(np.exp(rng.uniform(np.log(scale_range[0]), np.log(scale_range[1]))))
     matrix = rigid_matrix(Rotation.random(random_state=rng).as_matrix(), GEO_ORIGIN + rng.uniform(-50, 50, 3))
     matrix[:3, :3] *= scale
     return matrix
@@ -183,16 +206,18 @@ def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_no
     started = time.time()
     config = PRESETS[preset]
     rng = np.random.default_rng(seed)
+    indoor = config.kind == "indoor"
+    gps = gps and not indoor
     out_dir = Path(out_dir)
     input_dir, truth_dir = out_dir / "input", out_dir / "truth"
     truth_dir.mkdir(parents=True, exist_ok=True)
 
-    scene = build_scene(rng)
+    scene = build_room(rng) if indoor else build_scene(rng)
     renderer = Renderer(scene)
     import open3d as o3d
 
     o3d.io.write_triangle_mesh(str(truth_dir / "mesh.ply"), scene.to_open3d())
-    sequences = sequences_for(config)
+    sequences = indoor_sequences(config, rng) if indoor else sequences_for(config)
     for seq in sequences:
         render_sequence(renderer, seq, input_dir, truth_dir, rng, gps)
         if seq.kind == "video":
@@ -201,12 +226,18 @@ def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_no
                 table = table[["frame", "time_us"]]
             table.to_csv(input_dir / "Videos" / f"{seq.name}_metadata.csv", index=False)
 
-    points, colours = scan(renderer, config.lidar_points, lidar_noise_m, rng)
-    lidar_from_scene = rigid_matrix(np.eye(3), GEO_ORIGIN) if gps else random_similarity(rng)
+    stations = INDOOR_STATIONS if indoor else None
+    points, colours = (scan(renderer, config.lidar_points, lidar_noise_m, rng, stations=stations, aerial_share=0.0,
+                            max_range_m=15.0) if indoor else scan(renderer, config.lidar_points, lidar_noise_m, rng))
+    lidar_from_scene = (rigid_matrix(np.eye(3), GEO_ORIGIN) if gps
+                        else random_similarity(rng, (1.0, 1.0) if indoor else (0.2, 5.0)))
     (input_dir / "Lidar").mkdir(parents=True, exist_ok=True)
     scanned = points @ lidar_from_scene[:3, :3].T + lidar_from_scene[:3, 3]
     write_las(input_dir / "Lidar" / "scan.las", scanned, colours, crs_epsg=2154)
     np.savetxt(truth_dir / "lidar_from_scene.txt", lidar_from_scene, fmt="%.15g")
+    if stations is not None:  # the scanner's positions, in the scan's frame
+        np.savetxt(truth_dir / "scan_stations.txt",
+                   np.asarray(stations) @ lidar_from_scene[:3, :3].T + lidar_from_scene[:3, 3], fmt="%.9g")
     geo = {"crs": CRS, "origin_m": GEO_ORIGIN.tolist(), "lidar_noise_m": lidar_noise_m,
            "gps_noise": asdict(GpsNoise()) if gps else None, "preset": preset, "seed": seed,
            "poles": [list(p) for p in scene.poles]}

@@ -146,6 +146,11 @@ class SceneBuilder:
         self.textures = TextureMaker(rng)
         self.texel_m = texel_m
         self.max_texture_px = max_texture_px
+        self.weak = False  # textures made now are weak: a plain paint with faint detail
+
+    def weak_texture(self, texture: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        paint = rng.uniform(0.55, 0.85, 3).astype(np.float32)
+        return np.clip(paint + 0.06 * (texture - texture.mean(axis=(0, 1))), 0, 1).astype(np.float32)
 
     def _part(self, name: str) -> int:
         if name not in self.scene.part_names:
@@ -155,6 +160,8 @@ class SceneBuilder:
     def _texture_for(self, width_m: float, height_m: float) -> tuple[int, float]:
         texel = max(self.texel_m, max(width_m, height_m) / self.max_texture_px)
         texture = self.textures.make(np.ceil(width_m / texel), np.ceil(height_m / texel))
+        if self.weak:
+            texture = self.weak_texture(texture, self.textures.rng)
         self.scene.textures.append(texture)
         return len(self.scene.textures) - 1, texel
 
@@ -232,4 +239,43 @@ def build_scene(rng: np.random.Generator, half_size_m: float = 12.0) -> Scene:
         builder.pole((cx + dx, cy + dy), 0.05, 0.0, 2.6)
     for x, y in ((0.5, 4.5), (-2.0, 8.0), (8.0, 2.0)):
         builder.pole((x + jitter(0.3), y + jitter(0.3)), rng.uniform(0.04, 0.06), 0.0, rng.uniform(3.0, 4.0))
+    return builder.scene
+
+
+ROOM_SIZE_M = (7.0, 5.5, 2.7)
+
+
+def build_room(rng: np.random.Generator, size_m=ROOM_SIZE_M) -> Scene:
+    """A furnished room (z up, floor at 0, centred on the origin): walls, floor and ceiling seen from
+    inside, two walls painted almost plain (weak texture), furniture that casts scan shadows."""
+    builder = SceneBuilder(rng, texel_m=0.005)
+    sx, sy, sz = size_m[0] / 2, size_m[1] / 2, size_m[2]
+    corner = lambda x, y, z: np.array([x, y, z], float)  # noqa: E731
+    walls = [  # counter-clockwise seen from inside the room
+        (corner(-sx, -sy, 0), corner(sx, -sy, 0), corner(sx, -sy, sz), corner(-sx, -sy, sz)),
+        (corner(sx, -sy, 0), corner(sx, sy, 0), corner(sx, sy, sz), corner(sx, -sy, sz)),
+        (corner(sx, sy, 0), corner(-sx, sy, 0), corner(-sx, sy, sz), corner(sx, sy, sz)),
+        (corner(-sx, sy, 0), corner(-sx, -sy, 0), corner(-sx, -sy, sz), corner(-sx, sy, sz)),
+    ]
+    for index, wall in enumerate(walls):
+        builder.weak = index in (1, 2)
+        for k in range(2):  # two panels per wall, each its own texture
+            a, b, c, d = wall
+            t0, t1 = k / 2, (k + 1) / 2
+            builder.quad(np.array([a + (b - a) * t0, a + (b - a) * t1, d + (c - d) * t1, d + (c - d) * t0]), "wall")
+    builder.weak = False
+    builder.ground(max(sx, sy), tiles=3)
+    builder.scene.vertices = [v if abs(v[0]) <= sx and abs(v[1]) <= sy else np.clip(v, [-sx, -sy, 0], [sx, sy, 0])
+                              for v in builder.scene.vertices]
+    builder.quad(np.array([corner(-sx, -sy, sz), corner(-sx, sy, sz), corner(sx, sy, sz), corner(sx, -sy, sz)]),
+                 "ceiling")
+    jitter = lambda scale: rng.uniform(-scale, scale)  # noqa: E731
+    furniture = [((-2.2, 1.6), (1.8, 0.9, 0.8)), ((1.8, 1.7), (1.2, 0.5, 1.8)), ((2.4, -1.3), (0.9, 0.9, 0.75)),
+                 ((-0.4, -0.2), (1.4, 0.8, 0.45)), ((-2.6, -1.8), (0.5, 0.5, 1.1))]
+    for (x, y), size in furniture:
+        builder.box((x + jitter(0.2), y + jitter(0.2)), np.asarray(size) * rng.uniform(0.9, 1.1, 3), jitter(0.4),
+                    part="furniture")
+    builder.box((0.9 + jitter(0.2), -0.6 + jitter(0.2)), (1.0, 0.6, 0.08), 0.2, base_z=0.72, part="table")
+    for dx, dy in ((-0.45, -0.25), (0.45, -0.25), (0.45, 0.25), (-0.45, 0.25)):
+        builder.pole((0.9 + dx, -0.6 + dy), 0.025, 0.0, 0.72)
     return builder.scene

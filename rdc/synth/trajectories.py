@@ -18,6 +18,7 @@ class Sequence:
     frame_names: list[str]
     cam_from_world: np.ndarray  # (N, 3, 4)
     fps: float = 0.0
+    exif_focal_35mm: float = 0.0  # written in the photos' EXIF when set (possibly wrong, as phones do)
 
 
 def _pose(center, target) -> np.ndarray:
@@ -60,3 +61,39 @@ def pass_video(n_frames: int) -> np.ndarray:
     ahead /= np.linalg.norm(ahead, axis=1, keepdims=True)
     targets = centers + 7.0 * ahead + np.array([0.0, 0.0, -4.0])
     return np.array([_pose(c, g) for c, g in zip(centers, targets)])
+
+
+def _handheld_pose(center, target, roll_rad: float) -> np.ndarray:
+    """A camera at `center` looking at `target`, turned by `roll_rad` about its optical axis."""
+    pose = _pose(center, target)
+    c, s = np.cos(roll_rad), np.sin(roll_rad)
+    roll = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return roll @ pose
+
+
+def handheld_photos(n: int, rng: np.random.Generator, room_m) -> np.ndarray:
+    """Photos taken walking around a room: from 1.0-1.8 m, looking across at walls and furniture,
+    rolled by up to 25 deg and pitched from -35 to +15 deg."""
+    half = np.asarray(room_m[:2]) / 2
+    poses = []
+    for k in range(n):
+        angle = 2 * np.pi * k / n + rng.uniform(-0.15, 0.15)
+        center = np.array([0.55 * half[0] * np.cos(angle), 0.55 * half[1] * np.sin(angle), rng.uniform(1.0, 1.8)])
+        look = angle + np.pi + rng.uniform(-0.9, 0.9)
+        distance = rng.uniform(2.0, 3.5)
+        pitch = np.radians(rng.uniform(-35, 15))
+        target = center + distance * np.array([np.cos(look) * np.cos(pitch), np.sin(look) * np.cos(pitch), np.sin(pitch)])
+        poses.append(_handheld_pose(center, target, np.radians(rng.uniform(-25, 25))))
+    return np.array(poses)
+
+
+def handheld_video(n_frames: int, room_m) -> np.ndarray:
+    """A phone carried along an ellipse in the room, panning slowly, its roll swaying by 15 deg."""
+    half = np.asarray(room_m[:2]) / 2
+    t = np.linspace(0, 1, n_frames)
+    angle = 0.3 + 1.6 * np.pi * t
+    centers = np.stack([0.45 * half[0] * np.cos(angle), 0.45 * half[1] * np.sin(angle), 1.4 + 0.1 * np.sin(6 * t)], 1)
+    look = angle + np.pi * 0.8
+    targets = centers + np.stack([2.5 * np.cos(look), 2.5 * np.sin(look), -0.6 + 0.4 * np.sin(4 * t)], 1)
+    rolls = np.radians(15.0) * np.sin(5 * np.pi * t)
+    return np.array([_handheld_pose(c, g, r) for c, g, r in zip(centers, targets, rolls)])
