@@ -101,6 +101,18 @@ SCHEMA: dict[str, Any] = {
         "min_inlier_ratio": _opt(0.5, float, "below this share of inliers the GPS is deemed too noisy",
                                  min=0.0, max=1.0),
     },
+    "scale_reference": {
+        "kind": _opt("none", str, "a known length giving metric scale without GPS or scan: baseline (two photos' "
+                     "camera centres), image_points (two scene points, each marked in two or more photos), "
+                     "model_points (two points in sfm/model's frame); docs/guide.md 'Units and scale'",
+                     choices=("none", "baseline", "image_points", "model_points")),
+        "distance_m": _opt(0.0, float, "the true distance between the two ends, in metres", min=0.0),
+        "accuracy_m": _opt(0.0, float, "how exact distance_m is (one standard deviation, metres)", min=0.0),
+        "images": _opt([], list, "baseline: the two photos as <sequence>/<frame>, e.g. [dslr/IMG_0001, dslr/IMG_0007]"),
+        "point_a": _opt({}, (dict, list), "image_points: {<sequence>/<frame>: [x, y]} pixels (top-left corner 0, 0) "
+                        "in two or more photos; model_points: [x, y, z]"),
+        "point_b": _opt({}, (dict, list), "the other end, like point_a"),
+    },
     "localize_videos": {
         "reference_frames": _opt(3, int, "registered frames on each side a frame is matched with when the "
                                  "nearest one on each side was not enough", min=1),
@@ -166,6 +178,11 @@ SCHEMA: dict[str, Any] = {
                                       "point this close", min=1e-4),
         "method": _opt("delaunay", str, "delaunay: tetrahedra labelled by a visibility graph cut (closed "
                        "surface); poisson: screened Poisson on camera-oriented normals", choices=("delaunay", "poisson")),
+        "camera_visibility": _opt(True, bool, "also let each registered image see the cloud points nearest "
+                                  "in its pixels (the cloud splatted at its pose), not only those near its "
+                                  "SfM points: visibility for every point a camera sees"),
+        "camera_visibility_images": _opt(200, int, "images giving direct visibility at most (spread over the "
+                                         "model; bounds time and memory)", min=1),
         "add_reconstruction_points": _opt(True, bool, "mesh the reconstruction's reliable points with the "
                                           "cloud, so that surfaces the scan missed still occlude (delaunay: "
                                           "only those farther than 2 resolutions from the cloud)"),
@@ -218,6 +235,8 @@ SCHEMA: dict[str, Any] = {
         "exclude_interpolated": _opt(True, bool, "leave out frames whose pose was interpolated"),
         "max_frames": _opt(0, int, "random subsample of this many frames (0: all)", min=0),
         "seed": _opt(0, int, "seed of the random subsample"),
+        "include_photos": _opt(False, bool, "also list the photo groups' frames with ground truth (no motion, so "
+                               "no flight-path vector and no motion filter)"),
     },
     "filter_trajectories": {
         "filter_time": _opt(1.0, float, "Savitzky-Golay window length in seconds", min=0.0),

@@ -85,20 +85,19 @@ def splat_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: 
     return int(np.clip(np.ceil(0.5 * focal_px * spacing_m / max(depth_m, 1e-6)), 0, max_radius))
 
 
-def render_scan(xyz: np.ndarray, rgb: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray,
-                spacing_m: float, leak_ratio: float = 0.05) -> ScanView:
-    """Splat the points in front of the camera; a pixel whose depth lies more than `leak_ratio`
-    behind the nearest depth around it is a point seen through a gap, and is emptied."""
+def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
+             leak_ratio: float):
+    """(depth (H, W), index into xyz of the point seen at each pixel or -1, splat radius)."""
     rotation, translation = cam_from_world[:, :3], cam_from_world[:, 3]
     points_cam = xyz @ rotation.T + translation
-    front = points_cam[:, 2] > 1e-3
-    points_cam, colours = points_cam[front], rgb[front]
-    pixels = camera.project(points_cam) if len(points_cam) else np.zeros((0, 2))
+    front = np.flatnonzero(points_cam[:, 2] > 1e-3)
+    pixels = camera.project(points_cam[front]) if len(front) else np.zeros((0, 2))
     inside = ((pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < camera.width)
               & (pixels[:, 1] < camera.height))
-    pixels, depth, colours = pixels[inside], points_cam[inside, 2], colours[inside]
+    pixels, depth, index = pixels[inside], points_cam[front[inside], 2], front[inside]
     zbuffer = np.full((camera.height, camera.width), np.inf, np.float32)
     winner = np.full((camera.height, camera.width), -1, np.int64)
+    radius = 0
     if len(depth):
         focal = float(camera.calibration_matrix()[0, 0])
         radius = splat_radius(spacing_m, focal, float(np.median(depth)))
@@ -109,8 +108,26 @@ def render_scan(xyz: np.ndarray, rgb: np.ndarray, camera: CameraModel, cam_from_
         with np.errstate(invalid="ignore"):
             leaked = np.isfinite(zbuffer) & (zbuffer - nearest > leak_ratio * nearest)
         zbuffer[leaked], winner[leaked] = np.inf, -1
+        winner = np.where(winner >= 0, index[np.maximum(winner, 0)], -1)
+    return zbuffer, winner, radius
+
+
+def visible_points(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
+                   leak_ratio: float = 0.05) -> np.ndarray:
+    """Indices of the points the camera sees: the nearest in their pixel, not behind a nearer surface."""
+    _, winner, _ = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio)
+    return np.unique(winner[winner >= 0])
+
+
+def render_scan(xyz: np.ndarray, rgb: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray,
+                spacing_m: float, leak_ratio: float = 0.05) -> ScanView:
+    """Splat the points in front of the camera; a pixel whose depth lies more than `leak_ratio`
+    behind the nearest depth around it is a point seen through a gap, and is emptied; gaps between
+    points are filled from their nearest neighbour."""
+    zbuffer, winner, radius = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio)
+    if (winner >= 0).any():
         zbuffer, winner = _fill_holes(zbuffer, winner, radius + 3)
     image = np.full((camera.height, camera.width, 3), 127, np.uint8)
     hit = winner >= 0
-    image[hit] = np.clip(colours[winner[hit]] * 255.0, 0, 255).astype(np.uint8)
+    image[hit] = np.clip(rgb[winner[hit]] * 255.0, 0, 255).astype(np.uint8)
     return ScanView(image, zbuffer, np.asarray(cam_from_world, float)[:3], camera)

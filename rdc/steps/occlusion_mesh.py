@@ -28,7 +28,10 @@ from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
 from rdc.geometry.cloud_ops import to_open3d, voxel_subsample_index
+from rdc.geometry.camera import CameraModel
 from rdc.geometry.delaunay_mesh import delaunay_graph_cut, rays_of
+from rdc.geometry.image_to_scan import scaled_camera
+from rdc.geometry.scan_view import visible_points
 from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import write_fused_vis
 from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud, write_ply
@@ -64,6 +67,37 @@ def transfer_visibility(cloud_xyz, model_xyz, offsets, ids, max_distance):
     for i in np.flatnonzero(found):
         out_ids[out_offsets[i]:out_offsets[i + 1]] = ids[offsets[nearest[i]]:offsets[nearest[i] + 1]]
     return out_offsets, out_ids
+
+
+def direct_visibility(points: np.ndarray, reconstruction: pycolmap.Reconstruction, lidar_from_model: Sim3,
+                      resolution: float, max_images: int, progress=lambda items, *a, **k: items):
+    """(offsets, image ids) CSR of the points each registered image sees directly: the nearest point
+    in its pixel of the cloud splatted at the image's pose (at most `max_images` images, evenly spread,
+    each at up to 1024 px: memory bounded by images x pixels)."""
+    ids = sorted(reconstruction.reg_image_ids())
+    ids = [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, min(max_images, len(ids))).astype(int))]
+    owners, seen_by = [], []
+    for image_id in progress(ids, "visibility from the cameras", unit="image"):
+        image = reconstruction.image(image_id)
+        camera, _ = scaled_camera(CameraModel.from_pycolmap(image.camera))
+        pose = lidar_from_model.transform_cam_from_world(np.asarray(image.cam_from_world().matrix()))
+        visible = visible_points(points, camera, pose, resolution)
+        owners.append(visible)
+        seen_by.append(np.full(len(visible), image_id))
+    owner = np.concatenate(owners) if owners else np.zeros(0, int)
+    image_ids = np.concatenate(seen_by) if seen_by else np.zeros(0, int)
+    order = np.argsort(owner, kind="stable")
+    counts = np.bincount(owner, minlength=len(points))
+    return np.concatenate([[0], np.cumsum(counts)]), image_ids[order]
+
+
+def merge_visibility(offsets_a, ids_a, offsets_b, ids_b):
+    """The union, point by point, of two CSR visibility lists over the same points."""
+    owner = np.concatenate([np.repeat(np.arange(len(offsets_a) - 1), np.diff(offsets_a)),
+                            np.repeat(np.arange(len(offsets_b) - 1), np.diff(offsets_b))])
+    pairs = np.unique(np.stack([owner, np.concatenate([ids_a, ids_b])], axis=1), axis=0)
+    counts = np.bincount(pairs[:, 0], minlength=len(offsets_a) - 1)
+    return np.concatenate([[0], np.cumsum(counts)]), pairs[:, 1]
 
 
 def oriented_normals(cloud_xyz, offsets, ids, centers, resolution):
@@ -147,6 +181,10 @@ def mesh_input(ctx: Context, section, resolution):
     model_xyz, model_offsets, model_ids, centers = reconstruction_visibility(reconstruction, lidar_from_model)
     offsets, ids = transfer_visibility(points, model_xyz, model_offsets, model_ids,
                                        section["visibility_distance_m"])
+    if section["camera_visibility"]:
+        offsets, ids = merge_visibility(offsets, ids, *direct_visibility(points, reconstruction, lidar_from_model,
+                                                                         resolution, section["camera_visibility_images"],
+                                                                         ctx.progress))
     if section["add_reconstruction_points"] and ctx.config["lidar"] != "none":
         # Surfaces the cameras saw but the scan missed still have to occlude: the reconstruction's
         # reliable points join the mesh input, with their own visibility. The Delaunay surface

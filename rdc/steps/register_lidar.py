@@ -415,7 +415,8 @@ def global_registration(source_xyz, source_ups, target, section, spacing, photos
                 refined, details = fine_registration(source_xyz, target, matrix, section, spacing)
             except UserError:
                 refined, details = None, None
-            if refined is not None and abs(np.log(Sim3.from_matrix(refined).scale / Sim3.from_matrix(matrix).scale)) < np.log(2):
+            ratio = Sim3.from_matrix(refined).scale / Sim3.from_matrix(matrix).scale if refined is not None else 0.0
+            if ratio > 0 and abs(np.log(ratio)) < np.log(2):  # else the ICP collapsed or blew the model up
                 matrix, fitness = refined, details["icp"][-1]["fitness"]
         score = hypothesis_score(scouts, scan, matrix, options) if scan is not None else {}
         judged.append({"matrix": matrix, "correlation": candidate["score"], "icp_fitness": fitness, **score})
