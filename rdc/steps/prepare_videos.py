@@ -74,7 +74,9 @@ def metadata_table(video: Path, info: dict, no_gt: bool, section: dict, crs: str
 def run(ctx: Context) -> None:
     section = ctx.section
     videos = find_videos(ctx.input("Videos"))
-    if not videos:
+    if not ctx.input("Videos").is_dir():
+        log.info("no Videos/ folder: photos only")
+    elif not videos:
         log.warning(f"{ctx.input('Videos')}: no video found ({', '.join(VIDEO_SUFFIXES)})")
     centroid = np.loadtxt(ctx.read("centroid.txt"), ndmin=1)
     out = ctx.output("videos", directory=True)
