@@ -1,16 +1,19 @@
 """export: the dataset, per video and per photo group, under the config's `output` folder.
 
 `<output>/<sequence>/`: poses.txt (KITTI odometry layout: 12 numbers per line, the pose of each frame
-in the first frame's camera, metres; NaN rows for frames without a pose), intrinsics.txt (3x3 K),
+in the first frame's camera, in dataset.yaml's units; NaN rows for frames without a pose), intrinsics.txt (3x3 K),
 camera.yaml (COLMAP model and params), `<frame>.jpg` and `<frame>.npy` (float32 depth, inf invalid),
 optional `<frame>.png` (KITTI: uint16 depth * 256, 0 invalid), metadata.csv, interpolated.txt,
 not_registered.txt, visualization.mp4 (2x2: image, ground truth, blend, occlusion depth; an orange
 border on interpolated frames). With `output_width`, images are resized (area), depth min-pooled
-(the nearest point of each output pixel) and the intrinsics scaled to match.
+(the nearest point of each output pixel) and the intrinsics scaled to match. `<output>/dataset.yaml`
+(also in the workspace's export/) says the unit of every length, where the scale comes from, and the
+registration's verdict overall and per sequence (rdc.io.dataset_yaml).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 from pathlib import Path
@@ -24,11 +27,13 @@ from rdc.geometry.camera import CameraModel
 from rdc.geometry.sim3 import Sim3
 from rdc.io.cameras import write_camera_yaml
 from rdc.io.colmap import model_poses, photo_groups
+from rdc.io.dataset_yaml import FILE as DATASET_YAML, describe, write_dataset_yaml
 from rdc.io.metadata import read_table
 from rdc.io.poses import write_poses_txt
 from rdc.io.video import VideoWriter
 from rdc.io.visualize import depth_range, grid_frame, min_pool_depth, read_rgb, resized_camera
 from rdc.step import Context, Step
+from rdc.units import read_metric_reference
 from rdc.workspace import remove_path
 
 log = logging.getLogger("rdc.export")
@@ -138,8 +143,22 @@ def run(ctx: Context) -> None:
             [lidar_from_model.transform_cam_from_world(all_poses[n]) for n in names], camera,
             ctx.read("depth") / group, None, None, ctx.section, PHOTO_VIDEO_FPS)
     (out / "exported.txt").write_text("".join(f"{name} {count}\n" for name, count in exported.items()))
-    ctx.report["sequences"] = exported
-    log.info(f"exported to {output}: " + ", ".join(f"{k} ({v} frames)" for k, v in exported.items()))
+    groups = photo_groups(model)
+    kinds = {name: ("photos" if name in groups else "video", count) for name, count in exported.items()}
+    description = describe_dataset(ctx, kinds, lidar_from_model)
+    for folder in (output, out):
+        write_dataset_yaml(folder / DATASET_YAML, description)
+    ctx.report.update(sequences=exported, units=description["units"], verdict=description["registration"]["verdict"])
+    log.info(f"exported to {output} (units: {description['units']}): "
+             + ", ".join(f"{k} ({v} frames)" for k, v in exported.items()))
+
+
+def describe_dataset(ctx: Context, sequences: dict, lidar_from_model: Sim3) -> dict:
+    """dataset.yaml: georegister's metric reference, the registration's verdict, per sequence."""
+    reference = read_metric_reference(ctx.read("georegistered"))
+    report_path = ctx.read("registration") / "report.json"
+    registration = json.loads(report_path.read_text()) if report_path.is_file() else {}
+    return describe(reference, registration, sequences, lidar_from_model.scale)
 
 
 STEP = Step(
