@@ -4,7 +4,9 @@ From the exported video sequences (poses.txt, intrinsics.txt, interpolated.txt):
 ground truth, the motion to the next frame in its own camera axes; its flight-path vector (FPV, the
 pixel the camera moves towards) when it moves forward. Filters (config): displacement at least
 `min_displacement_m`, rotation at most `max_rotation_deg`, forward motion only, interpolated frames
-out, then a seeded random subsample of `max_frames`. Photo groups have no motion and are left out.
+out, then a seeded random subsample of `max_frames`. Photo groups have no motion: they are left out
+(report.json says so) unless `include_photos`, which lists their frames with ground truth, without FPV.
+The run's last words: a warning when dataset.yaml's units are not metres.
 
 Writes `<output>/test_files.txt` (`<sequence>/<frame>.jpg` per line) and `<output>/fpv.txt`
 (`<sequence>/<frame>.jpg x_px y_px`), the inputs of `rdc eval --list --fpv`; and the workspace's
@@ -22,8 +24,10 @@ import numpy as np
 import pandas as pd
 
 from rdc.geometry.poses import flight_path_vectors, motion_in_camera
+from rdc.io.dataset_yaml import read_dataset_yaml
 from rdc.io.poses import read_poses_txt
 from rdc.step import Context, Step
+from rdc.units import GUIDE, METRES
 
 log = logging.getLogger("rdc.eval_subset")
 
@@ -59,19 +63,62 @@ def sequence_candidates(folder: Path, section: dict) -> tuple[pd.DataFrame, dict
     return frames[keep], counts
 
 
+PHOTO_SUFFIXES = (".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".png")  # .png last: KITTI depth PNGs
+PHOTOS_LEFT_OUT = ("photos are not evaluation frames by default: there is no motion between photos, hence no "
+                   "flight-path vector and no motion filter; eval_subset.include_photos: true lists them")
+
+
+def photo_candidates(folder: Path) -> pd.DataFrame:
+    """The photos of an exported group that have a ground-truth map (no motion, no FPV)."""
+    frames = []
+    for depth in sorted(folder.glob("*.npy")):
+        image = next((depth.with_suffix(s) for s in PHOTO_SUFFIXES if depth.with_suffix(s).is_file()), None)
+        if image is not None:
+            frames.append(f"{folder.name}/{image.name}")
+    return pd.DataFrame({"frame": frames, "fpv_x": np.nan, "fpv_y": np.nan})
+
+
+def select(output: Path, sequences: list[str], section: dict) -> tuple[pd.DataFrame, dict]:
+    """Every sequence's kept frames and, per sequence, why the others were left out."""
+    chosen, report = [], {}
+    for sequence in sequences:
+        folder = output / sequence
+        if (folder / "metadata.csv").is_file():
+            frames, dropped = sequence_candidates(folder, section)
+            report[sequence] = {"kind": "video", "kept": len(frames), "dropped": dropped}
+        else:
+            frames = photo_candidates(folder)
+            report[sequence] = {"kind": "photos", "kept": len(frames) if section["include_photos"] else 0}
+            if not section["include_photos"]:
+                report[sequence].update(frames=len(frames), left_out=PHOTOS_LEFT_OUT)
+                continue
+        chosen.append(frames)
+    frames = pd.concat(chosen) if chosen else pd.DataFrame(columns=["frame", "fpv_x", "fpv_y"])
+    return frames, report
+
+
+def why_none(report: dict) -> str:
+    """Why no frame was kept, in the terms of the configuration."""
+    videos = {k: v for k, v in report.items() if v["kind"] == "video"}
+    photos = [k for k, v in report.items() if v["kind"] == "photos"]
+    if not videos and photos:
+        return (f"the scene has only photo groups ({', '.join(photos)}), and {PHOTOS_LEFT_OUT}"
+                if any(report[g].get("left_out") for g in photos) else "no photo has a ground-truth map")
+    if not videos:
+        return "no sequence was exported"
+    dropped = {}
+    for entry in videos.values():
+        for reason, count in entry["dropped"].items():
+            dropped[reason] = dropped.get(reason, 0) + count
+    return ("every video frame fails a filter (" + ", ".join(f"{r}: {c}" for r, c in dropped.items() if c)
+            + "); relax the eval_subset section")
+
+
 def run(ctx: Context) -> None:
     section = ctx.section
     output = Path(ctx.config["output"])
     sequences = [line.split()[0] for line in (ctx.read("export") / "exported.txt").read_text().splitlines()]
-    chosen, report = [], {}
-    for sequence in sequences:
-        folder = output / sequence
-        if not (folder / "metadata.csv").is_file():
-            continue  # a photo group
-        frames, dropped = sequence_candidates(folder, section)
-        chosen.append(frames)
-        report[sequence] = {"kept": len(frames), "dropped": dropped}
-    frames = pd.concat(chosen) if chosen else pd.DataFrame(columns=["frame", "fpv_x", "fpv_y"])
+    frames, report = select(output, sequences, section)
     if section["max_frames"] and len(frames) > section["max_frames"]:
         frames = frames.sample(section["max_frames"], random_state=section["seed"]).sort_values("frame")
     out = ctx.output("eval_subset", directory=True)
@@ -79,6 +126,8 @@ def run(ctx: Context) -> None:
     with_fpv = frames[np.isfinite(frames.fpv_x.astype(float))]
     (out / "fpv.txt").write_text("".join(f"{f} {x:.3f} {y:.3f}\n" for f, x, y in
                                          zip(with_fpv.frame, with_fpv.fpv_x, with_fpv.fpv_y)))
+    if not len(frames):
+        report["reason"] = why_none(report)
     report["total"] = len(frames)
     (out / "report.json").write_text(json.dumps(report, indent=2))
     output.mkdir(parents=True, exist_ok=True)
@@ -86,8 +135,18 @@ def run(ctx: Context) -> None:
         shutil.copy(out / name, output / name)
     ctx.report.update({"frames": len(frames)})
     if not len(frames):
-        log.warning("no frame passes the evaluation filters: see eval_subset/report.json for what drops them")
+        log.warning(f"no evaluation frame: {report['reason']} (eval_subset/report.json)")
     log.info(f"{len(frames)} evaluation frames ({len(with_fpv)} with a flight-path vector) in {output / 'test_files.txt'}")
+    warn_units(ctx.read("export"), output)
+
+
+def warn_units(export_dir: Path, output: Path) -> None:
+    """The end of the run: say it again when the dataset is not in metres."""
+    description = read_dataset_yaml(export_dir) or {}
+    if description.get("units", METRES) != METRES:
+        log.warning(f"NO METRIC REFERENCE: the dataset in {output} is in the reconstruction's arbitrary unit, not "
+                    f"metres (units: {description['units']} in dataset.yaml). For metres give scale_reference "
+                    f"({GUIDE}); rdc eval on it needs --align")
 
 
 STEP = Step(
