@@ -31,8 +31,17 @@ def dataset_frames(dataset: Path, list_file: Path | None) -> list[str]:
         if not list_file.is_file():
             raise UserError(f"--list {list_file}: not found")
         names = [line.split()[0] for line in list_file.read_text().splitlines() if line.strip()]
-        return [n.removesuffix(".npy").removesuffix(".jpg").removesuffix(".png") for n in names]
+        return [_frame_name(n) for n in names]
     return sorted(p.relative_to(dataset).with_suffix("").as_posix() for p in dataset.glob("*/*.npy"))
+
+
+LIST_SUFFIXES = (".npy", ".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+
+
+def _frame_name(line: str) -> str:
+    """`<sequence>/<frame>` of a --list entry: an image or depth suffix removed (photos may be .tif)."""
+    path = Path(line)
+    return path.with_suffix("").as_posix() if path.suffix.lower() in LIST_SUFFIXES else line
 
 
 def _load_npy(path: Path) -> np.ndarray:

@@ -23,6 +23,8 @@ from rdc.eval.inputs import (Prediction, check_ground_truth, check_predictions, 
 from rdc.eval.metrics import LOWER_IS_BETTER, METRICS
 from rdc.eval.poses import odometry_scales
 from rdc.eval.protocols import Settings, describe, resolve_settings
+from rdc.io.dataset_yaml import read_dataset_yaml
+from rdc.units import METRES
 
 __all__ = ["evaluate", "Prediction", "read_fpv", "dataset_frames", "CLI_COLUMNS"]
 log = logging.getLogger("rdc.eval")
@@ -39,6 +41,7 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
     {name: overall metrics and counts}. None options take the protocol's default."""
     settings = resolve_settings(protocol, min_depth, max_depth, crop, align, align_per, invalid, scale, ranges)
     dataset, out = Path(dataset), Path(out)
+    units = dataset_units(dataset, settings)
     frames = dataset_frames(dataset, list_file)
     if not frames:
         raise UserError(f"{dataset}: no ground-truth frame (<sequence>/<frame>.npy) found")
@@ -67,8 +70,20 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
     summary = {name: acc.summary() for name, acc in accumulators.items()}
     _warn_missing(summary, settings)
     out.mkdir(parents=True, exist_ok=True)
-    write_report(out, accumulators, settings, dataset, frames, preds, set(references), bool(job.fpv), fitted, run)
+    write_report(out, accumulators, settings, dataset, frames, preds, set(references), bool(job.fpv), fitted, run,
+                 units=units)
     return summary
+
+
+def dataset_units(dataset: Path, settings: Settings) -> str | None:
+    """The unit dataset.yaml gives (None without one); absolute metrics on a dataset that is not in
+    metres are refused unless the predictions are aligned to the ground truth."""
+    units = (read_dataset_yaml(dataset) or {}).get("units")
+    if units is not None and units != METRES and settings.align == "none" and not settings.odometry:
+        raise UserError(f"{dataset / 'dataset.yaml'}: units are {units}, so absolute depth metrics would compare "
+                        "metres with the reconstruction's unit: give --align median (or scale, scale-shift) or "
+                        "--scale odometry, or give the scene a scale_reference and export it again")
+    return units
 
 
 def _odometry(dataset: Path, preds: dict, frames: list[str], prediction_poses) -> dict:
@@ -107,21 +122,22 @@ def _clean(value):
 
 
 def report_data(accumulators: dict, settings: Settings, dataset: Path, frames: list[str], references: set,
-                run: dict | None = None) -> dict:
+                run: dict | None = None, units: str | None = None) -> dict:
     predictors = {}
     for name, acc in accumulators.items():
         predictors[name] = {**acc.summary(), "reference": name in references,
                             "alignment_factors": acc.alignment_factors(), "sequences": acc.by_sequence(),
                             "ranges": acc.by_range()}
     sequences = sorted({f.split("/")[0] for f in frames})
-    return {"settings": {**settings.as_dict(), "dataset": str(dataset), "frames": len(frames),
+    return {"settings": {**settings.as_dict(), "dataset": str(dataset), "dataset_units": units, "frames": len(frames),
                          "sequences": sequences, "columns": ["density", *settings.columns]},
             "predictors": predictors, "run": run or {}}
 
 
 def write_report(out: Path, accumulators: dict, settings: Settings, dataset: Path, frames: list[str], preds: dict,
-                 references: set, with_fpv: bool, fitted: dict | None = None, run: dict | None = None) -> None:
-    data = report_data(accumulators, settings, dataset, frames, references, run)
+                 references: set, with_fpv: bool, fitted: dict | None = None, run: dict | None = None,
+                 units: str | None = None) -> None:
+    data = report_data(accumulators, settings, dataset, frames, references, run, units)
     (out / "summary.json").write_text(json.dumps(_clean(data), indent=2))
     paths = [plots.plot_error_vs_depth(out, accumulators, "gt", "ground-truth depth (m)"),
              plots.plot_error_vs_depth(out, accumulators, "est", "predicted depth (m), as scored"),
@@ -171,7 +187,7 @@ def summary_markdown(data: dict, settings: Settings, plot_paths: list[Path]) -> 
     lines += metric_table(methods, columns, ["algorithm"])
     if refs:
         lines += ["", "Reference predictors (not ranked):", ""] + metric_table(refs, columns, ["reference"], bold=False)
-    lines += [""] + _units_note(columns, settings)
+    lines += [""] + _units_note(columns, settings, s.get("dataset_units"))
     factors = [(n, p["alignment_factors"]) for n, p in predictors.items() if p["alignment_factors"]]
     if factors:
         lines += ["", "Alignment scale factors: " + "; ".join(
@@ -196,7 +212,7 @@ def summary_markdown(data: dict, settings: Settings, plot_paths: list[Path]) -> 
     return lines
 
 
-def _units_note(columns: list[str], settings: Settings) -> list[str]:
+def _units_note(columns: list[str], settings: Settings, dataset_units: str | None = None) -> list[str]:
     pooled = [k for k in columns if METRICS[k][2] == "pooled" and k != "density"]
     image = [k for k in columns if METRICS[k][2] == "image"]
     parts = ["density: share of the GT pixels with a valid prediction (finite, > 0)."]
@@ -208,4 +224,7 @@ def _units_note(columns: list[str], settings: Settings) -> list[str]:
         parts.append("Threshold metrics (a1-a3, P_delta) count GT pixels without a prediction as misses.")
     parts.append("Units in brackets (m: metres; %: percent; 1/km: inverse kilometres; 100 log: 100 x natural log); "
                  "the others are ratios or shares. Formulas: docs/metrics.md.")
+    if dataset_units not in (None, METRES):
+        parts.append(f"The ground truth is not metric (dataset.yaml: units {dataset_units}): the predictions "
+                     "were aligned to it, and 'm' stands for its unit.")
     return [" ".join(parts)]
