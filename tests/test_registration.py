@@ -56,8 +56,8 @@ def test_registration_from_gps_matches_the_truth(synth_small, synth_small_regist
     assert (ws / "registration" / "aligned.mlp").read_text().count("<MLMesh") == 2
 
 
-def _with_manual(config, matrix_path):
-    section = dict(config["register_lidar"], manual_matrix=str(matrix_path))
+def _with_manual(config, matrix_path, refine=False):
+    section = dict(config["register_lidar"], manual_matrix=str(matrix_path), refine=refine)
     return dict(config, register_lidar=section)
 
 
@@ -149,3 +149,32 @@ def test_global_registration_recovers_a_random_similarity(synth_small, synth_sma
             print(f"\nglobal registration (moved by scale {moved.scale:.3f}) vs {name}: {translation * 1000:.2f} mm, "
                   f"{rotation:.4f} deg, scale {scale_error:.4%}")
         assert translation < bound_m and rotation < bound_deg and scale_error < 0.002
+
+
+def test_manual_matrix_is_the_start_of_the_refinement_and_a_wrong_one_as_given_stops(
+        synth_small, synth_small_registered, tmp_path):
+    """The automatic registration moved by 30 cm and turned by 2 deg: refined (the default) it comes
+    back onto the truth; used as given (refine: false) the photos reject it and the run stops."""
+    from scipy.spatial.transform import Rotation
+
+    ws = Path(synth_small_registered["workspace"])
+    automatic = Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
+    turn = Rotation.from_rotvec(np.radians(2.0) * np.array([0.3, 0.2, 0.93])).as_matrix()
+    wrong = Sim3(automatic.scale, turn @ automatic.rotation, automatic.translation + np.array([0.3, 0.0, 0.0]))
+    np.savetxt(tmp_path / "wrong.txt", wrong.matrix())
+    truth, centers = true_lidar_from_model(synth_small, ws)
+    try:
+        Pipeline(_with_manual(synth_small_registered, tmp_path / "wrong.txt", refine=True)).run(only="register_lidar")
+        refined = Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
+        report = json.loads((ws / "registration" / "report.json").read_text())
+        assert report["method"] == "manual + refinement" and report["verdict"]["status"] == "strong"
+        displacement = np.linalg.norm(refined.apply(centers) - truth.apply(centers), axis=1)
+        rotation = np.degrees(np.arccos(np.clip((np.trace(refined.rotation @ truth.rotation.T) - 1) / 2, -1, 1)))
+        assert np.median(displacement) < 0.03 and rotation < 0.1
+        with pytest.raises(UserError, match="the registration is weak.*accept_weak"):
+            Pipeline(_with_manual(synth_small_registered, tmp_path / "wrong.txt")).run(only="register_lidar")
+        assert np.allclose(np.loadtxt(ws / "registration" / "lidar_from_model.txt"), refined.matrix())
+        rejected = json.loads((ws / "registration.rejected" / "report.json").read_text())
+        assert rejected["verdict"]["photos_confirmed"] < 3 and rejected["verdict"]["median_error_px"] > 5
+    finally:
+        Pipeline(synth_small_registered).run(only="register_lidar")  # back to the automatic result

@@ -86,7 +86,7 @@ def splat_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: 
 
 
 def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
-             leak_ratio: float):
+             leak_ratio: float, leak_window_factor: int = 2):
     """(depth (H, W), index into xyz of the point seen at each pixel or -1, splat radius)."""
     rotation, translation = cam_from_world[:, :3], cam_from_world[:, 3]
     points_cam = xyz @ rotation.T + translation
@@ -103,7 +103,7 @@ def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, s
         radius = splat_radius(spacing_m, focal, float(np.median(depth)))
         _splat(pixels[:, 0].astype(np.int64), pixels[:, 1].astype(np.int64), depth.astype(np.float32),
                radius, camera.width, camera.height, zbuffer, winner)
-        window = 2 * radius + 5
+        window = leak_window_factor * (radius + 1) + 3
         nearest = cv2.erode(zbuffer, np.ones((window, window), np.uint8))
         with np.errstate(invalid="ignore"):
             leaked = np.isfinite(zbuffer) & (zbuffer - nearest > leak_ratio * nearest)
@@ -113,9 +113,11 @@ def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, s
 
 
 def visible_points(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
-                   leak_ratio: float = 0.05) -> np.ndarray:
-    """Indices of the points the camera sees: the nearest in their pixel, not behind a nearer surface."""
-    _, winner, _ = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio)
+                   leak_ratio: float = 0.02, leak_window_factor: int = 4) -> np.ndarray:
+    """Indices of the points the camera sees: the nearest in their pixel, and not behind a nearer
+    surface anywhere in a wide window (a point seen through a gap would carve a hole in the
+    occlusion surface, so this errs on the side of seeing less)."""
+    _, winner, _ = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio, leak_window_factor)
     return np.unique(winner[winner >= 0])
 
 
