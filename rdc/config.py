@@ -167,7 +167,8 @@ SCHEMA: dict[str, Any] = {
                                     max=90.0),
         "global_candidates": _opt(5, int, "global search: best hypotheses kept per pair of up directions", min=1),
         "global_photos": _opt(8, int, "global search: photos that judge each hypothesis", min=2),
-        "global_hypotheses": _opt(12, int, "global search: hypotheses refined and judged by the photos", min=1),
+        "global_refined": _opt(3, int, "global search: the best-judged hypotheses refined by the ICP", min=1),
+        "global_hypotheses": _opt(12, int, "global search: hypotheses judged by the photos", min=1),
         "global_min_margin": _opt(0.2, float, "global search: the best hypothesis must have this share more "
                                   "photo correspondences than any different one", min=0.0, max=1.0),
     },
@@ -178,9 +179,10 @@ SCHEMA: dict[str, Any] = {
                                       "point this close", min=1e-4),
         "method": _opt("delaunay", str, "delaunay: tetrahedra labelled by a visibility graph cut (closed "
                        "surface); poisson: screened Poisson on camera-oriented normals", choices=("delaunay", "poisson")),
-        "camera_visibility": _opt(True, bool, "also let each registered image see the cloud points nearest "
-                                  "in its pixels (the cloud splatted at its pose), not only those near its "
-                                  "SfM points: visibility for every point a camera sees"),
+        "camera_visibility": _opt("auto", str, "cloud points far from every SfM point take the images that see "
+                                  "them directly (the nearest in their pixels when the cloud is splatted at "
+                                  "each image's pose); auto: when the SfM has fewer than one point per 100 "
+                                  "cloud points", choices=("auto", "on", "off")),
         "camera_visibility_images": _opt(200, int, "images giving direct visibility at most (spread over the "
                                          "model; bounds time and memory)", min=1),
         "add_reconstruction_points": _opt(True, bool, "mesh the reconstruction's reliable points with the "

@@ -46,7 +46,7 @@ def test_ground_truth_of_frames_left_out_of_the_scan_matches_their_sensor_depth(
                   f"median |GT - sensor| / sensor {figures['median']:.2%}, within 5 % {figures['within_5pct']:.1%}, "
                   f"ghosts {figures['ghosts']:.2%}")
         assert figures["median"] <= 0.015 and figures["within_5pct"] >= 0.90 and figures["ghosts"] < 0.005
-        assert figures["coverage"] >= 0.20  # issue 13 asks 30 %: the closing note gives the figures
+        assert figures["coverage"] >= 0.28  # issue 13 asks 30 %: measured 32.6-37.7 %, SfM runs vary a little
 
 
 def test_registration_matches_each_frames_own_depth_registration(icl_run, capsys):

@@ -86,7 +86,7 @@ def splat_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: 
 
 
 def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
-             leak_ratio: float, leak_window_factor: int = 2):
+             leak_ratio: float, leak_window_factor: int = 2, smooth_only: bool = False):
     """(depth (H, W), index into xyz of the point seen at each pixel or -1, splat radius)."""
     rotation, translation = cam_from_world[:, :3], cam_from_world[:, 3]
     points_cam = xyz @ rotation.T + translation
@@ -107,17 +107,23 @@ def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, s
         nearest = cv2.erode(zbuffer, np.ones((window, window), np.uint8))
         with np.errstate(invalid="ignore"):
             leaked = np.isfinite(zbuffer) & (zbuffer - nearest > leak_ratio * nearest)
+        if smooth_only:  # also empty pixels near a depth jump: the silhouettes' neighbours
+            farthest = cv2.dilate(np.where(np.isfinite(zbuffer), zbuffer, 0).astype(np.float32),
+                                  np.ones((window, window), np.uint8))
+            with np.errstate(invalid="ignore"):
+                leaked |= np.isfinite(zbuffer) & (farthest - nearest > leak_ratio * nearest)
         zbuffer[leaked], winner[leaked] = np.inf, -1
         winner = np.where(winner >= 0, index[np.maximum(winner, 0)], -1)
     return zbuffer, winner, radius
 
 
 def visible_points(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
-                   leak_ratio: float = 0.02, leak_window_factor: int = 4) -> np.ndarray:
+                   leak_ratio: float = 0.02, leak_window_factor: int = 4, smooth_only: bool = False) -> np.ndarray:
     """Indices of the points the camera sees: the nearest in their pixel, and not behind a nearer
     surface anywhere in a wide window (a point seen through a gap would carve a hole in the
-    occlusion surface, so this errs on the side of seeing less)."""
-    _, winner, _ = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio, leak_window_factor)
+    occlusion surface, so this errs on the side of seeing less); with `smooth_only`, pixels near a
+    depth jump see nothing either (a ray grazing a silhouette erodes it)."""
+    _, winner, _ = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio, leak_window_factor, smooth_only)
     return np.unique(winner[winner >= 0])
 
 

@@ -69,6 +69,19 @@ def transfer_visibility(cloud_xyz, model_xyz, offsets, ids, max_distance):
     return out_offsets, out_ids
 
 
+SPARSE_RECONSTRUCTION_RATIO = 100  # cloud points per reconstruction point beyond which the SfM is sparse
+
+
+def use_camera_visibility(setting: str, reconstruction_points: int, cloud_points: int) -> bool:
+    """Direct visibility where the reconstruction is too sparse to lend its own (auto): measured, it
+    took a real room with 328 SfM points for 500k cloud points from 26-35 % to 34-38 % of the
+    sensor's pixels with GT, but raised ghosts on the outdoor synthetic scene (12k SfM points for
+    125k cloud points: 0.03 % -> 0.15 %), where the SfM already sees enough."""
+    if setting == "auto":
+        return reconstruction_points * SPARSE_RECONSTRUCTION_RATIO < cloud_points
+    return setting == "on"
+
+
 def direct_visibility(points: np.ndarray, reconstruction: pycolmap.Reconstruction, lidar_from_model: Sim3,
                       resolution: float, max_images: int, progress=lambda items, *a, **k: items):
     """(offsets, image ids) CSR of the points each registered image sees directly: the nearest point
@@ -92,10 +105,14 @@ def direct_visibility(points: np.ndarray, reconstruction: pycolmap.Reconstructio
 
 
 def merge_visibility(offsets_a, ids_a, offsets_b, ids_b):
-    """The union, point by point, of two CSR visibility lists over the same points."""
-    owner = np.concatenate([np.repeat(np.arange(len(offsets_a) - 1), np.diff(offsets_a)),
-                            np.repeat(np.arange(len(offsets_b) - 1), np.diff(offsets_b))])
-    pairs = np.unique(np.stack([owner, np.concatenate([ids_a, ids_b])], axis=1), axis=0)
+    """Points without visibility in the first CSR list take theirs from the second: the SfM's own
+    observations where it has them (measured on the outdoor scenes: adding direct visibility to
+    points the SfM already sees raised ghosts from 0.03 % to 0.23 %), direct visibility elsewhere."""
+    owner_a = np.repeat(np.arange(len(offsets_a) - 1), np.diff(offsets_a))
+    owner_b = np.repeat(np.arange(len(offsets_b) - 1), np.diff(offsets_b))
+    unseen_b = np.diff(offsets_a)[owner_b] == 0
+    owner = np.concatenate([owner_a, owner_b[unseen_b]])
+    pairs = np.unique(np.stack([owner, np.concatenate([ids_a, ids_b[unseen_b]])], axis=1), axis=0)
     counts = np.bincount(pairs[:, 0], minlength=len(offsets_a) - 1)
     return np.concatenate([[0], np.cumsum(counts)]), pairs[:, 1]
 
@@ -181,7 +198,9 @@ def mesh_input(ctx: Context, section, resolution):
     model_xyz, model_offsets, model_ids, centers = reconstruction_visibility(reconstruction, lidar_from_model)
     offsets, ids = transfer_visibility(points, model_xyz, model_offsets, model_ids,
                                        section["visibility_distance_m"])
-    if section["camera_visibility"]:
+    if use_camera_visibility(section["camera_visibility"], len(model_xyz), len(points)):
+        log.info(f"{len(model_xyz)} reconstruction points for {len(points)} cloud points: visibility from the "
+                 "cameras directly too (occlusion_mesh.camera_visibility)")
         offsets, ids = merge_visibility(offsets, ids, *direct_visibility(points, reconstruction, lidar_from_model,
                                                                          resolution, section["camera_visibility_images"],
                                                                          ctx.progress))

@@ -399,40 +399,57 @@ def _same_registration(a: np.ndarray, b: np.ndarray, source_xyz: np.ndarray) -> 
     return np.median(moved) < 0.02 * size and rotation_angle_deg(sa.rotation, sb.rotation) < 2.0
 
 
+def _icp_hypothesis(matrix, source_xyz, target, section, spacing):
+    """(matrix, ICP fitness) of a hypothesis refined by the ICP, or (None, None) where the ICP lost
+    the overlap, collapsed the model or blew it up."""
+    if len(source_xyz) < section["icp_min_points"]:
+        return None, None
+    try:
+        refined, details = fine_registration(source_xyz, target, matrix, section, spacing)
+    except UserError:
+        return None, None
+    ratio = Sim3.from_matrix(refined).scale / Sim3.from_matrix(matrix).scale
+    if ratio <= 0 or abs(np.log(ratio)) > np.log(2):
+        return None, None
+    return refined, details["icp"][-1]["fitness"]
+
+
 def global_registration(source_xyz, source_ups, target, section, spacing, photos, scan, options):
-    """No GPS: hypotheses for every pair of up directions, each refined by the ICP where the
-    reconstruction has points enough, then judged by the photos against the rendered scan (or, for a
-    scan without colour or intensity, by the ICP's fitness). Returns (matrix, report)."""
+    """No GPS: hypotheses for every pair of up directions, judged by a few photos against the scan
+    rendered where each hypothesis puts them; the best `global_refined` go through the ICP (where the
+    reconstruction has points enough) and are judged again. A scan without colour or intensity
+    leaves the ICP's fitness as the only judge. Returns (matrix, report)."""
     candidates = global_candidates(source_xyz, source_ups, target, section)[:section["global_hypotheses"]]
     if not candidates:
         raise UserError("the global registration found no candidate: the reconstruction has too few points")
-    judged = []
+    if scan is None:
+        judged = []
+        for candidate in candidates:
+            refined, fitness = _icp_hypothesis(candidate["matrix"], source_xyz, target, section, spacing)
+            judged.append({"matrix": refined if refined is not None else candidate["matrix"],
+                           "correlation": candidate["score"], "icp_fitness": fitness})
+        judged.sort(key=lambda h: h["icp_fitness"] or -1.0, reverse=True)
+        return judged[0]["matrix"], {"hypotheses": len(judged),
+                                     "best": {k: v for k, v in judged[0].items() if k != "matrix"}}
     scouts = {name: photos[name] for name in list(photos)[::max(1, len(photos) // section["global_photos"])]}
-    for candidate in candidates:
-        matrix, fitness = candidate["matrix"], None
-        if len(source_xyz) >= section["icp_min_points"]:
-            try:
-                refined, details = fine_registration(source_xyz, target, matrix, section, spacing)
-            except UserError:
-                refined, details = None, None
-            ratio = Sim3.from_matrix(refined).scale / Sim3.from_matrix(matrix).scale if refined is not None else 0.0
-            if ratio > 0 and abs(np.log(ratio)) < np.log(2):  # else the ICP collapsed or blew the model up
-                matrix, fitness = refined, details["icp"][-1]["fitness"]
-        score = hypothesis_score(scouts, scan, matrix, options) if scan is not None else {}
-        judged.append({"matrix": matrix, "correlation": candidate["score"], "icp_fitness": fitness, **score})
-        log.debug(f"hypothesis: correlation {candidate['score']:.3f}, ICP fitness {fitness}, {score}")
-    key = ((lambda h: (h["correspondences"], h["photos_posed"])) if scan is not None
-           else (lambda h: (h["icp_fitness"] or -1.0,)))
+    key = lambda h: (h["correspondences"], h["photos_posed"])  # noqa: E731
+    judged = sorted(({"matrix": c["matrix"], "correlation": c["score"], "icp_fitness": None,
+                      **hypothesis_score(scouts, scan, c["matrix"], options)} for c in candidates), key=key, reverse=True)
+    for hypothesis in judged[:section["global_refined"]]:
+        refined, fitness = _icp_hypothesis(hypothesis["matrix"], source_xyz, target, section, spacing)
+        if refined is not None:
+            score = hypothesis_score(scouts, scan, refined, options)
+            if key(score) >= key(hypothesis):
+                hypothesis.update(matrix=refined, icp_fitness=fitness, **score)
     judged.sort(key=key, reverse=True)
     best = judged[0]
-    if scan is not None and best["photos_posed"] == 0:
+    if best["photos_posed"] == 0:
         raise UserError("the global registration failed: no photo matches the scan rendered at any hypothesis; "
                         "give register_lidar.manual_matrix (see registration/aligned.mlp)")
     rival = next((h for h in judged[1:] if not _same_registration(h["matrix"], best["matrix"], source_xyz)), None)
     report = {"hypotheses": len(judged), "best": {k: v for k, v in best.items() if k != "matrix"},
-              "second_distinct": {k: v for k, v in rival.items() if k != "matrix"} if rival else None}
-    if scan is not None:
-        report["margin"] = (1.0 - rival["correspondences"] / max(best["correspondences"], 1)) if rival else 1.0
+              "second_distinct": {k: v for k, v in rival.items() if k != "matrix"} if rival else None,
+              "margin": (1.0 - rival["correspondences"] / max(best["correspondences"], 1)) if rival else 1.0}
     return best["matrix"], report
 
 
