@@ -138,7 +138,13 @@ class Pipeline:
             force: bool = False) -> list[str]:
         """Run the selected steps that are stale or pending (all with `force`, `only` always)."""
         ran = []
-        for step in self.select(only, start, until):
+        selected = self.select(only, start, until)
+        if any(s.name == "georegister" for s in selected) and self.config.get("lidar") == "none" and \
+                self.config.get("scale_reference", {}).get("kind", "none") == "none":
+            log.warning("no scan and no scale_reference: the dataset will be in metres only if GPS georegisters "
+                        "the model (georegister says so); otherwise in an arbitrary unit (docs/guide.md, "
+                        "'Units and scale')")
+        for step in selected:
             state = self.state(step.name)
             if state.state == "done" and not force and not only:
                 log.info(f"{step.name}: done, skipped")
