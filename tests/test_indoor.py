@@ -61,4 +61,4 @@ def test_indoor_preset_end_to_end(tmp_path, capsys):
               f"{figures['ghosts']:.3%}, GT on {np.mean(coverage):.1%} of the pixels that see a surface")
     assert np.median(errors[:, 0]) < 0.01 and np.median(errors[:, 1]) < 0.2
     assert figures["median"] <= 0.015 and figures["within_5pct"] >= 0.90 and figures["ghosts"] < 0.005
-    assert np.mean(coverage) > 0.05  # sparse GT of a 400k-point scan: issue 14's dense GT is what fills it
+    assert np.mean(coverage) >= 0.30  # measured 31.0 % (1.5M-point scan; 9.6 % with 400k points)

@@ -59,7 +59,7 @@ PRESETS = {
                      sfm_frames=110),
     # photo_orbit: handheld photos; video_frames: one handheld video
     "indoor": Preset(kind="indoor", photo_grid=0, photo_orbit=30, video_frames=60, fps=10.0,
-                     lidar_points=400_000, sfm_frames=60),
+                     lidar_points=1_500_000, sfm_frames=60),
 }
 
 # The indoor scan: a tripod at three places in the room, furniture casting shadows behind it.
