@@ -288,10 +288,10 @@ def photo_scores(photos: dict[str, Photo], evidence: list[PhotoEvidence], lidar_
         row = {"photo": e.name, "matches": e.matches, "inliers": e.inliers, "render_covered": round(e.covered, 3)}
         if e.inliers:
             others = [o for o in usable if o.name != e.name]
+            judgeable = bool(others) or not fitted  # a fitted similarity needs other photos to judge it
             judge = fit_similarity(photos, others, lidar_from_model) if fitted and others else lidar_from_model
-            errors = reprojection_errors(photos[e.name], e, judge)
             predicted = cam_from_lidar(photos[e.name].cam_from_model, lidar_from_model)
-            row.update({"error_px": float(np.median(errors)) if fitted is False or others else None,
+            row.update({"error_px": float(np.median(reprojection_errors(photos[e.name], e, judge))) if judgeable else None,
                         "cross_validated": bool(fitted and others),
                         "pnp_center_offset": float(np.linalg.norm(_center(predicted) - _center(e.cam_from_lidar))),
                         "pnp_rotation_offset_deg": rotation_angle_deg(predicted[:, :3], e.cam_from_lidar[:, :3])})

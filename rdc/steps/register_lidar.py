@@ -1,17 +1,21 @@
-"""register_lidar: the similarity taking the reconstruction into the point cloud's (metric) frame.
+"""register_lidar: the similarity taking the reconstruction into the point cloud's (metric) frame,
+and a verdict on it from evidence it did not optimize.
 
-The reconstruction's sparse points are aligned onto the cleaned cloud: from identity when the model
-is georegistered, else from a global search: the model's up from its level cameras, the cloud's from
-its dominant plane, then yaw steps x scale factors with the horizontal shift from an FFT correlation
-of top-view occupancy in height bands; the best hypotheses are refined by the ICP with scale and
-the fittest kept. (FPFH + RANSAC, tried first, failed on sparse SfM points against a dense scan.) Then multi-scale ICP with scale (point-to-point with scaling,
-correspondence distance halving per scale), and a robust point-to-plane refinement at the finest.
-A manual matrix (`manual_matrix`: 4x4 text as CloudCompare writes it, or a MeshLab .mlp) replaces
-all of it; it maps the reconstruction (registration/reconstruction.ply) onto the cloud.
+Start: identity when the model is georegistered, `manual_matrix` (4x4 text as CloudCompare writes
+it, or a MeshLab .mlp) when given, else a global search: up hypotheses for the model (its cameras'
+x axes, its cameras' mean up) and for the cloud (dominant plane, principal directions of its
+normals), each pair swept in yaw x scale with the shift from an FFT correlation of occupancy in
+height bands, every hypothesis judged by a few photos against the scan rendered where it puts
+them. (FPFH + RANSAC, tried first, failed on sparse SfM points against a dense scan.) Refinement:
+multi-scale ICP with scale and a robust point-to-plane ICP with scale where the reconstruction has
+points enough, and the photos' own correspondences with the rendered scan (rdc.geometry.
+image_to_scan); the ICP's result when the photos confirm it, else theirs. Verdict: each checked
+photo against the similarity fitted on the others; a weak one stops the run (accept_weak).
 
 Writes `registration/`: lidar_from_model.txt (4x4), reconstruction.ply (model points, model frame),
-reconstruction_in_lidar.ply, aligned.mlp (MeshLab: cloud + aligned reconstruction),
-report.json and report.png.
+reconstruction_in_lidar.ply, aligned.mlp (MeshLab: cloud + aligned reconstruction), report.json,
+report.png and overlays/ (photo | render | blend); a weak registration's reports go to
+`registration.rejected/` instead.
 """
 
 from __future__ import annotations
@@ -381,14 +385,12 @@ def image_options(section: dict) -> dict:
 
 
 def hypothesis_score(photos: dict, scan: tuple, matrix: np.ndarray, options: dict) -> dict:
-    """How well the scan, rendered where a hypothesis puts the photos, explains them: the photos
-    whose own pose against the render agrees, and their correspondences."""
+    """How well the scan, rendered where a hypothesis puts the photos, explains them: the photos that
+    could be posed against their render, and their correspondences."""
     sim = Sim3.from_matrix(matrix)
     evidence = its.gather_evidence(photos, scan, sim, np.inf, options)
     posed = [e for e in evidence if e.inliers]
-    agreeing = [e for e in posed if np.median(its.reprojection_errors(photos[e.name], e, sim)) < 20 * options["max_error_px"]]
-    return {"photos_posed": len(posed), "photos_agreeing": len(agreeing),
-            "correspondences": int(sum(e.inliers for e in posed))}
+    return {"photos_posed": len(posed), "correspondences": int(sum(e.inliers for e in posed))}
 
 
 def _same_registration(a: np.ndarray, b: np.ndarray, source_xyz: np.ndarray) -> bool:

@@ -165,8 +165,9 @@ def run(ctx: Context) -> None:
         log.info(f"the default initialization registered {sizes[0][1] if sizes else 0} of {len(frames)} "
                  "images: mapping again with a relaxed initialization")
         retry = map_images(ctx, database, fixed, out, relaxed=True)
-        if _largest_sizes(retry) and (not sizes or _largest_sizes(retry)[0][1] > sizes[0][1]):
-            models, sizes = retry, _largest_sizes(retry)
+        retry_sizes = _largest_sizes(retry)
+        if retry_sizes and (not sizes or retry_sizes[0][1] > sizes[0][1]):
+            models, sizes = retry, retry_sizes
         else:
             relaxed = False
     if not sizes or sizes[0][1] < min(section["min_model_size"], max(3, len(frames) // 2)):
