@@ -322,12 +322,14 @@ def plot_report(path: Path, quality: dict, report: dict, section: dict) -> None:
         photos.bar(np.arange(len(rows)), errors[order], color=colours)
         photos.axhline(section["verify_max_error_px"], color="k", ls="--",
                        label=f"threshold {section['verify_max_error_px']:g} px")
-        photos.set_yscale("log")
+        photos.set_ylim(0, 1.1 * max(errors.max(), 2 * section["verify_max_error_px"]))
+        photos.xaxis.get_major_locator().set_params(integer=True)
         photos.legend()
     else:
         photos.text(0.5, 0.5, "no photo could be matched\nwith the rendered scan", ha="center", va="center",
                     transform=photos.transAxes)
-    photos.set(xlabel="checked photos, sorted", ylabel="median error against the scan (px, log)",
+    photos.set(xlabel="photos that matched the scan, sorted (green: confirm)",
+               ylabel="median error against the scan (px)",
                title=f"verdict: {verdict['status'].upper()}"
                + (f" ({verdict.get('photos_confirmed')} of {verdict.get('photos_checked')} photos confirm)"
                   if verdict.get("photos_checked") is not None else ""))
