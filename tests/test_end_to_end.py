@@ -120,7 +120,8 @@ def test_without_gps_the_global_registration_leads_to_ground_truth_as_good(tmp_p
 
     generate(tmp_path, preset="small", seed=3, gps=False)
     Pipeline(load_config(tmp_path / "scene.yaml")).run()
-    assert json.loads((tmp_path / "workspace" / "registration" / "report.json").read_text())["method"] == "global"
+    report = json.loads((tmp_path / "workspace" / "registration" / "report.json").read_text())
+    assert report["method"] == "global + refinement" and report["verdict"]["status"] == "strong"
     scan_scale = Sim3.from_matrix(np.loadtxt(tmp_path / "truth" / "lidar_from_scene.txt")).scale
     totals = Counter()
     for produced in sorted((tmp_path / "workspace" / "depth").glob("*/*.npy")):
