@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from rdc.errors import UserError
-from rdc.io.cameras import read_known_camera
+from rdc.io.cameras import intrinsics_fixed, read_known_camera
 from rdc.steps.sfm import camera_for
 
 
@@ -52,6 +52,7 @@ def test_camera_yaml_modes_and_the_config_decide_what_is_fixed():
                                                             "known": True, "fixed": True}
     assert camera_for(rows("prior"), "OPENCV", "fixed")["fixed"] is False  # the file says prior
     assert camera_for(rows(""), "OPENCV", "fixed")["fixed"] is True  # metadata intrinsics follow the config
+    assert intrinsics_fixed(rows("fixed"), "prior") and not intrinsics_fixed(rows("prior"), "fixed")  # localize_videos
     unknown = pd.DataFrame({"camera_model": [""], "camera_params": [""], "camera_mode": [""]})
     assert camera_for(unknown, "OPENCV", "fixed") == {"model": "OPENCV", "params": "", "known": False, "fixed": False}
 

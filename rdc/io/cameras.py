@@ -71,3 +71,13 @@ def known_camera_columns(table, path: Path) -> None:
     table["camera_model"] = camera.model
     table["camera_params"] = " ".join(repr(p) for p in camera.params)
     table["camera_mode"] = mode
+
+
+def intrinsics_fixed(rows, known_intrinsics: str) -> bool:
+    """Whether a sequence's metadata rows hold known intrinsics that must not be refined: its
+    camera.yaml's mode, or sfm.known_intrinsics for intrinsics from a metadata CSV."""
+    known = rows[(rows.camera_model != "") & (rows.camera_params != "")]
+    if not len(known):
+        return False
+    mode = known.camera_mode.iloc[0] if "camera_mode" in known else ""
+    return (mode or known_intrinsics) == "fixed"

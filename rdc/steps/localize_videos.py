@@ -30,6 +30,7 @@ from rdc.config import section_hash
 from rdc.errors import UserError
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.refine import refine_camera, refine_pose
+from rdc.io.cameras import intrinsics_fixed
 from rdc.io.colmap import CPU, cam_from_world, extract_camera_group, extraction_options, match_pairs
 from rdc.io.colmap import poses_only_model, write_model
 from rdc.io.metadata import read_table
@@ -220,7 +221,7 @@ def localize_video(ctx: Context, table: pd.DataFrame, reconstruction: pycolmap.R
             for f, n, img in table[table.image.isin(poses)][["frame", "name", "image"]].itertuples(index=False)]
     observations = ObservationLog(out / "work" / video, int(table.groupby("chunk").size().max()))
     rows += sequential_pass(ctx, table, reconstruction, database_path, camera, poses, observations)
-    if section["refine_intrinsics"]:
+    if section["refine_intrinsics"] and not intrinsics_fixed(table, ctx.config["sfm"]["known_intrinsics"]):
         camera = refine_video_camera(camera, observations, poses, section)
     shutil.rmtree(out / "work" / video)
     return {"video": video, "poses": poses, "camera": camera, "rows": rows}

@@ -16,6 +16,7 @@ import pycolmap
 from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
+from rdc.io.cameras import intrinsics_fixed
 from rdc.io.colmap import CPU, choose_peak_threshold, extract_camera_group, extraction_options, match_pairs, write_model
 from rdc.io.metadata import read_tables, sampled_videos_digest
 from rdc.step import Context, Step
@@ -31,9 +32,8 @@ def camera_for(rows: pd.DataFrame, default_model: str, known_intrinsics: str) ->
     known = rows[(rows.camera_model != "") & (rows.camera_params != "")]
     if len(known):
         params = ",".join(str(known.camera_params.iloc[0]).split())
-        mode = known.camera_mode.iloc[0] if "camera_mode" in known else ""
         return {"model": known.camera_model.iloc[0], "params": params, "known": True,
-                "fixed": (mode or known_intrinsics) == "fixed"}
+                "fixed": intrinsics_fixed(rows, known_intrinsics)}
     return {"model": default_model, "params": "", "known": False, "fixed": False}
 
 
