@@ -49,6 +49,21 @@ def test_ground_truth_of_frames_left_out_of_the_scan_matches_their_sensor_depth(
         assert figures["coverage"] >= 0.28  # issue 13 asks 30 %: measured 32.6-37.7 %, SfM runs vary a little
 
 
+def _true_similarity(model, world_from_cam: dict, centroid: np.ndarray) -> Sim3:
+    """lidar_from_model from the reference poses: the rotation that best maps the model's camera
+    orientations onto theirs, then the scale and shift that best fit the camera centres."""
+    images = [model.image(i) for i in model.reg_image_ids()]
+    references = [world_from_cam[int(Path(image.name).stem)] for image in images]
+    u, _, vt = np.linalg.svd(sum(ref[:3, :3] @ image.cam_from_world().rotation.matrix()
+                                 for ref, image in zip(references, images)))
+    rotation = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    model_centers = np.array([image.projection_center() for image in images])
+    lidar_centers = np.array([ref[:3, 3] - centroid for ref in references])
+    a, b = (model_centers - model_centers.mean(axis=0)) @ rotation.T, lidar_centers - lidar_centers.mean(axis=0)
+    scale = float((a * b).sum() / (a * a).sum())
+    return Sim3(scale, rotation, lidar_centers.mean(axis=0) - scale * rotation @ model_centers.mean(axis=0))
+
+
 def test_registration_matches_each_frames_own_depth_registration(icl_run, capsys):
     """Reference poses from coloured ICP of each frame's depth onto the scan (icl_scene): evidence the
     image-based registration never used."""
@@ -59,6 +74,14 @@ def test_registration_matches_each_frames_own_depth_registration(icl_run, capsys
     centroid = np.array(json.loads((ws / "lidar" / "summary.json").read_text())["centroid"])
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
     model = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
+    true = _true_similarity(model, truth["world_from_cam"], centroid)
+    model_centers = np.array([model.image(i).projection_center() for i in model.reg_image_ids()])
+    displacement = np.linalg.norm(lidar_from_model.apply(model_centers) - true.apply(model_centers), axis=1)
+    angle = rotation_angle_deg(lidar_from_model.rotation, true.rotation)
+    with capsys.disabled():
+        print(f"\nicl-nuim registration vs the true similarity: {angle:.3f} deg, scale "
+              f"{abs(lidar_from_model.scale / true.scale - 1):.3%}, cameras moved {displacement.max() * 1000:.1f} mm at most")
+    assert displacement.max() < 0.01 and angle < 0.2  # issue 13's bounds
     for image_id in model.reg_image_ids():
         image = model.image(image_id)
         pose = lidar_from_model.transform_cam_from_world(np.asarray(image.cam_from_world().matrix()))

@@ -154,12 +154,13 @@ def triangulate(observations: list[tuple[pycolmap.Image, np.ndarray]], key: str)
         directions.append(rotation.T @ ray / np.linalg.norm(ray))
     centres, directions = np.array(centres), np.array(directions)
     projectors = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]
-    point = np.linalg.solve(projectors.sum(axis=0), np.einsum("nij,nj->i", projectors, centres))
+    # the angle first: rays from one photo marked twice are parallel, and their system singular
     angle = max(np.degrees(np.arccos(np.clip(d1 @ d2, -1, 1))) for i, d1 in enumerate(directions)
                 for d2 in directions[i + 1:])
     if angle < MIN_RAY_ANGLE_DEG:
         raise UserError(f"{key}: the photos see it from nearly the same direction (rays {angle:.2f} deg apart, "
                         f"need {MIN_RAY_ANGLE_DEG:g}): mark it in photos taken farther apart")
+    point = np.linalg.solve(projectors.sum(axis=0), np.einsum("nij,nj->i", projectors, centres))
     errors, depths = [], []
     for image, pixel in observations:
         cam_from_world = np.asarray(image.cam_from_world().matrix())
