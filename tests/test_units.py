@@ -207,6 +207,7 @@ def marked_point(scene: Path, photo: str, pixel: tuple[int, int], count: int = 3
     return point, marks
 
 
+@pytest.mark.slow  # a second scale-reference run; the baseline one is quick
 def test_image_points_give_metres_within_one_percent(photos_only):
     scene, _ = photos_only
     a, marks_a = marked_point(scene, "IMG_0005", (120, 300))
@@ -341,7 +342,8 @@ def test_per_sequence_registration_figures():
 
 
 def test_scan_dataset_carries_the_registration_verdict(synth_small_rendered):
-    Pipeline(synth_small_rendered).run(until="eval_subset")
+    # export alone: earlier tests rerun register_lidar, and re-rendering for this check costs minutes
+    Pipeline(synth_small_rendered).run(only="export")
     output, workspace = Path(synth_small_rendered["output"]), Path(synth_small_rendered["workspace"])
     description = yaml.safe_load((output / "dataset.yaml").read_text())
     report = json.loads((workspace / "registration" / "report.json").read_text())
