@@ -1,58 +1,110 @@
-"""Logging set-up: a readable terminal, and with --log FILE everything (native libraries too) in FILE."""
+"""Logging set-up: a readable terminal, and everything (native libraries too) in a log file.
+
+Every command that does heavy work writes its full log to a file: `--log FILE`, else the default
+`<workspace>/logs/rdc.log` (`default_log_path`). What C++ libraries print (COLMAP's glog lines,
+open3d, ffmpeg) goes to that file; the terminal shows it only with `-vv`.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import sys
+from pathlib import Path
+
+LOG_NAME = Path("logs") / "rdc.log"
 
 _console = None  # the terminal's stream, kept when fd 1 and 2 are sent to the log file
+_log_file: Path | None = None  # the file the current command logs to, if any
+
+
+def default_log_path(folder: str | Path) -> Path:
+    """The log file of a workspace (or of any output folder of a command): `<folder>/logs/rdc.log`."""
+    return Path(folder) / LOG_NAME
+
+
+def log_file_path() -> Path | None:
+    """The log file the current command writes to (None when it keeps no log)."""
+    return _log_file
 
 
 def console_stream():
     return _console if _console is not None else sys.stderr
 
 
-def setup_logging(verbosity: int = 0, log_file: str | None = None) -> None:
+class _StepFormatter(logging.Formatter):
+    """-v: `[step] message` (the logger's last name), warnings marked; the default shows the message."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        message = super().format(record)
+        where = record.name.rsplit(".", 1)[-1]
+        level = "" if record.levelno < logging.WARNING else f"{record.levelname.lower()}: "
+        return f"[{where}] {level}{message}"
+
+
+def setup_logging(verbosity: int = 0, log_file: str | Path | None = None) -> None:
     """Default: a line per step and its main figures; -v: details; -vv: also native libraries' logs."""
+    global _log_file
     root = logging.getLogger("rdc")
-    root.handlers.clear()
+    for handler in list(root.handlers):
+        root.removeHandler(handler)
+        if isinstance(handler, logging.FileHandler):
+            handler.close()
     root.setLevel(logging.DEBUG)
     root.propagate = False
     console = logging.StreamHandler(console_stream())
     console.setLevel(logging.INFO if verbosity == 0 else logging.DEBUG)
-    console.setFormatter(logging.Formatter("%(message)s" if verbosity == 0 else
-                                           "%(levelname)s %(name)s: %(message)s"))
+    console.setFormatter(logging.Formatter("%(message)s") if verbosity == 0 else _StepFormatter("%(message)s"))
     root.addHandler(console)
-    if log_file:
-        handler = logging.FileHandler(log_file)
+    _log_file = Path(log_file) if log_file else None
+    if _log_file:
+        _log_file.parent.mkdir(parents=True, exist_ok=True)
+        handler = logging.FileHandler(_log_file)
         handler.setLevel(logging.DEBUG)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         root.addHandler(handler)
     try:
         import pycolmap
 
+        # Native INFO lines are wanted where they end up in a file, or on the terminal with -vv.
         pycolmap.logging.minloglevel = 0 if verbosity >= 2 or log_file else 2
     except (ImportError, AttributeError):
         pass
 
 
+def _fd_of(stream) -> int | None:
+    try:
+        return stream.fileno()
+    except (AttributeError, OSError, ValueError):  # pytest's capture, io.StringIO
+        return None
+
+
 @contextlib.contextmanager
-def native_output_to(log_file: str | None):
-    """Send what C++ libraries print on fd 1 and 2 to `log_file`; the terminal keeps our own output."""
+def native_output_to(log_file: str | Path | None):
+    """Send what C++ libraries print on fd 1 and 2 to `log_file` (os.devnull when None); Python's
+    own output (print, logging, progress bars, tracebacks) keeps going to the terminal."""
     global _console
-    if not log_file:
-        yield
-        return
+    target = str(log_file) if log_file else os.devnull
     sys.stdout.flush()
     sys.stderr.flush()
-    saved_out, saved_err = os.dup(1), os.dup(2)
-    _console = os.fdopen(os.dup(2), "w", buffering=1)
-    for handler in logging.getLogger("rdc").handlers:
-        if isinstance(handler, logging.StreamHandler) and not isinstance(handler, logging.FileHandler):
-            handler.setStream(_console)
-    log_fd = os.open(log_file, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    saved = {1: os.dup(1), 2: os.dup(2)}
+    swapped = {}
+    for name, fd in (("stdout", 1), ("stderr", 2)):
+        stream = getattr(sys, name)
+        if _fd_of(stream) == fd:  # a real terminal or pipe: keep it on a copy of the fd
+            swapped[name] = stream
+            setattr(sys, name, os.fdopen(os.dup(saved[fd]), "w", buffering=1,
+                                         encoding=stream.encoding, errors=stream.errors))
+    previous_console = _console
+    _console = sys.stderr
+    handlers = [h for h in logging.getLogger("rdc").handlers
+                if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)]
+    old_streams = [h.setStream(_console) for h in handlers]
+    if log_file:
+        Path(log_file).parent.mkdir(parents=True, exist_ok=True)
+    log_fd = os.open(target, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     os.dup2(log_fd, 1)
     os.dup2(log_fd, 2)
     os.close(log_fd)
@@ -61,12 +113,36 @@ def native_output_to(log_file: str | None):
     finally:
         sys.stdout.flush()
         sys.stderr.flush()
-        os.dup2(saved_out, 1)
-        os.dup2(saved_err, 2)
-        os.close(saved_out)
-        os.close(saved_err)
-        for handler in logging.getLogger("rdc").handlers:
-            if handler.stream is _console:
-                handler.setStream(sys.stderr)
-        _console.close()
-        _console = None
+        os.dup2(saved[1], 1)
+        os.dup2(saved[2], 2)
+        os.close(saved[1])
+        os.close(saved[2])
+        for handler, stream in zip(handlers, old_streams):
+            handler.setStream(stream)
+        for name, stream in swapped.items():
+            getattr(sys, name).close()
+            setattr(sys, name, stream)
+        _console = previous_console
+
+
+def human(value, digits: int = 3) -> str:
+    """A number for people: 3 significant digits, thousands separated, no 17-digit floats;
+    dicts and lists element-wise (`a: 1.23, b: 4`)."""
+    if isinstance(value, dict):
+        return ", ".join(f"{k}: {human(v, digits)}" for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(human(v, digits) for v in value) + "]"
+    if isinstance(value, bool) or not isinstance(value, (int, float)) and not hasattr(value, "__float__"):
+        return str(value)
+    if isinstance(value, int) or (hasattr(value, "dtype") and value.dtype.kind in "iu"):
+        return f"{int(value):,}"
+    number = float(value)
+    if not math.isfinite(number) or number == 0:
+        return f"{number:g}"
+    magnitude = math.floor(math.log10(abs(number)))
+    if magnitude >= digits:
+        return f"{round(number):,}"
+    if magnitude < -4:
+        return f"{number:.{digits - 1}e}"
+    decimals = max(0, digits - 1 - magnitude)
+    return f"{number:.{decimals}f}"
