@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import time
 import uuid
 from dataclasses import dataclass
@@ -14,6 +15,7 @@ from pathlib import Path
 
 from rdc.config import section_hash
 from rdc.errors import UserError
+from rdc.log import human
 from rdc.step import Context, Step
 from rdc.workspace import Workspace, digest, remove_path
 
@@ -97,6 +99,9 @@ class Pipeline:
         return {s.step.name: s for s in self.states()}[name]
 
     def _state(self, step: Step, known: dict[str, StepState]) -> StepState:
+        since = running_since(self.workspace, step.name)
+        if since:
+            return StepState(step, "running", f"since {since}")
         manifest = self.workspace.read_manifest(step.name)
         if manifest is None:
             return StepState(step, "pending")
@@ -178,11 +183,16 @@ class Pipeline:
                                                  sort_keys=True).encode(), digest_size=16).hexdigest()
         ctx = Context(self.config, ws, step, fingerprint=fingerprint)
         started = time.time()
+        marker = _running_marker(ws, step.name)
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(f"{os.getpid()} {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(started))}")
         try:
             step.run(ctx)
         except BaseException:
             ws.clear_tmp(list(step.writes))
             raise
+        finally:
+            marker.unlink(missing_ok=True)
         ws.commit(list(step.writes))
         remove_path(ws.resume_path(step.name))
         manifest = {
@@ -200,7 +210,24 @@ class Pipeline:
         }
         ws.write_manifest(step.name, manifest)
         log.info(f"{step.name}: done in {manifest['wall_s']:.1f} s")
+        if ctx.report:
+            log.debug(f"{step.name}: {human(ctx.report)}")
         return manifest
+
+
+def _running_marker(workspace: Workspace, step_name: str) -> Path:
+    return workspace.manifest_path(step_name).with_suffix(".running")
+
+
+def running_since(workspace: Workspace, step_name: str) -> str | None:
+    """When the step now running started (its marker names a live process), else None."""
+    marker = _running_marker(workspace, step_name)
+    try:
+        pid, since = marker.read_text().split(" ", 1)
+        os.kill(int(pid), 0)
+    except (OSError, ValueError):
+        return None
+    return since
 
 
 def _jsonable(value):

@@ -10,9 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
-from tqdm import tqdm
-
-from rdc.log import console_stream
+from rdc.progress import progress, watch
 from rdc.workspace import Workspace
 
 
@@ -111,8 +109,10 @@ class Context:
         key.write_text(self.fingerprint)
         return folder
 
-    def progress(self, iterable: Iterable, desc: str, total: int | None = None, unit: str = "it"):
-        return tqdm(iterable, desc=f"{self.step.name}: {desc}", total=total, unit=unit,
-                    leave=False, dynamic_ncols=True, file=console_stream(),
-                    # None: no bar when the terminal is not a TTY (logs and CI stay readable)
-                    disable=None if logging.getLogger("rdc").isEnabledFor(logging.WARNING) else True)
+    def progress(self, iterable: Iterable | None, desc: str, total: int | None = None, unit: str = "it"):
+        """rdc.progress's bar (a terminal) or rate-limited log lines (elsewhere), named after the step."""
+        return progress(iterable, f"{self.step.name}: {desc}", total, unit, logger=f"rdc.{self.step.name}")
+
+    def watch(self, desc: str, total: int | None, count, unit: str = "it"):
+        """Progress of a blocking library call, `count()` polled (rdc.progress.watch)."""
+        return watch(f"{self.step.name}: {desc}", total, count, unit, logger=f"rdc.{self.step.name}")

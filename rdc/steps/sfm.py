@@ -19,6 +19,7 @@ from rdc.errors import UserError
 from rdc.io.cameras import intrinsics_fixed
 from rdc.io.colmap import CPU, choose_peak_threshold, extract_camera_group, extraction_options, match_pairs, write_model
 from rdc.io.metadata import read_tables, sampled_videos_digest
+from rdc.progress import sqlite_rows
 from rdc.step import Context, Step
 from rdc.workspace import remove_path
 
@@ -90,7 +91,8 @@ def match(ctx: Context, database: Path, frames: pd.DataFrame, out: Path) -> str:
     return matcher
 
 
-def map_images(ctx: Context, database: Path, fixed_camera_ids: set[int], out: Path, relaxed: bool = False) -> dict:
+def map_images(ctx: Context, database: Path, fixed_camera_ids: set[int], out: Path, relaxed: bool = False,
+               on_image=None) -> dict:
     """The models COLMAP finds; `relaxed`: an initial pair with fewer inliers and a smaller
     triangulation angle (weakly textured scenes where the default initialization finds none)."""
     section = ctx.section
@@ -109,7 +111,8 @@ def map_images(ctx: Context, database: Path, fixed_camera_ids: set[int], out: Pa
         options.mapper.init_min_tri_angle = 4.0
         options.mapper.abs_pose_min_num_inliers = 15
         options.min_num_matches = 10
-    return pycolmap.incremental_mapping(database, ctx.workspace.root, models_dir, options=options)
+    return pycolmap.incremental_mapping(database, ctx.workspace.root, models_dir, options=options,
+                                        next_image_callback=on_image)
 
 
 def _largest_sizes(models: dict) -> list[tuple[int, int]]:
@@ -143,22 +146,26 @@ def run(ctx: Context) -> None:
     database = out / "database.db"
     options = extraction_options(section["max_image_size"], section["max_num_features"])
     fixed, thresholds = set(), {}
-    for sequence, rows in ctx.progress(list(frames.groupby("sequence", sort=False)), "features", unit="camera"):
-        camera = camera_for(rows, section["camera_model"], section["known_intrinsics"])
-        is_video = bool((rows.fps > 0).any())
-        threshold, keypoints = choose_peak_threshold(ws, rows.image.tolist(), camera, options,
-                                                     section["min_keypoints"], out)
-        if threshold != options.sift.peak_threshold:
-            log.info(f"{sequence}: weak texture ({keypoints} SIFT keypoints per image at the default "
-                     f"threshold), extracting with peak threshold {threshold:.4g}")
-        thresholds[sequence] = threshold
-        group_options = extraction_options(section["max_image_size"], section["max_num_features"], threshold)
-        extract_camera_group(database, ws, rows.image.tolist(), camera, group_options,
-                             mask_for(ctx, sequence, is_video))
-        if camera["fixed"]:
-            fixed.add(_camera_id_of(database, rows.image.iloc[0]))
-    matcher = match(ctx, database, frames, out)
-    models = map_images(ctx, database, fixed, out)
+    with ctx.watch("features", len(frames), lambda: sqlite_rows(database, "keypoints"), unit="image"):
+        for sequence, rows in frames.groupby("sequence", sort=False):
+            camera = camera_for(rows, section["camera_model"], section["known_intrinsics"])
+            is_video = bool((rows.fps > 0).any())
+            threshold, keypoints = choose_peak_threshold(ws, rows.image.tolist(), camera, options,
+                                                         section["min_keypoints"], out)
+            if threshold != options.sift.peak_threshold:
+                log.info(f"{sequence}: weak texture ({keypoints} SIFT keypoints per image at the default "
+                         f"threshold), extracting with peak threshold {threshold:.4g}")
+            thresholds[sequence] = threshold
+            group_options = extraction_options(section["max_image_size"], section["max_num_features"], threshold)
+            extract_camera_group(database, ws, rows.image.tolist(), camera, group_options,
+                                 mask_for(ctx, sequence, is_video))
+            if camera["fixed"]:
+                fixed.add(_camera_id_of(database, rows.image.iloc[0]))
+    pairs = len(frames) * (len(frames) - 1) // 2 if choose_matcher(section, frames) == "exhaustive" else None
+    with ctx.watch("matching", pairs, lambda: sqlite_rows(database, "two_view_geometries"), unit="pair"):
+        matcher = match(ctx, database, frames, out)
+    with ctx.progress(None, "mapping", total=len(frames), unit="image") as bar:
+        models = map_images(ctx, database, fixed, out, on_image=bar.update)
     sizes = _largest_sizes(models)
     relaxed = not sizes or sizes[0][1] < min(max(3, 0.8 * len(frames)), len(frames))
     if relaxed:
