@@ -12,23 +12,92 @@ from rdc.errors import UserError
 log = logging.getLogger("rdc")
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Shows each option's default (unless none, false or already said) and keeps epilogs as written."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "%(default)" in text or "(default" in text or action.default in (None, False, argparse.SUPPRESS) \
+                or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """An epilog may be a function (the step list imports every step: only when help is shown)."""
+
+    def format_help(self) -> str:
+        if callable(self.epilog):
+            self.epilog = self.epilog()
+        return super().format_help()
+
+
 def _add_common(parser: argparse.ArgumentParser, top: bool = False) -> None:
     # Sub-commands must not reset what was given before the command name: SUPPRESS keeps it.
     parser.add_argument("-v", "--verbose", action="count", default=0 if top else argparse.SUPPRESS,
-                        help="more output (-v info, -vv debug and native library logs)")
+                        help="more output: -v details (per-step figures, choices made), "
+                             "-vv also the native libraries' logs (COLMAP, open3d) on the terminal")
     parser.add_argument("--log", metavar="FILE", default=None if top else argparse.SUPPRESS,
-                        help="write the full log, native libraries included, to FILE")
+                        help="the full log, native libraries included (default: logs/rdc.log in the "
+                             "workspace, or in the --out folder)")
+
+
+def _log_file(args) -> Path | None:
+    """--log, else the default log of the folder the command works in (None: a command that keeps none)."""
+    from rdc.log import default_log_path
+
+    if args.log:
+        return Path(args.log)
+    if args.command in ("run", "check"):
+        from rdc.config import load_config
+
+        return default_log_path(load_config(args.config)["workspace"])
+    if args.command in ("demo", "synth", "eval"):
+        return default_log_path(args.out)
+    return None
 
 
 def _cmd_run(args) -> int:
     from rdc.config import load_config
-    from rdc.log import native_output_to
+    from rdc.log import log_file_path
     from rdc.pipeline import Pipeline
+    from rdc.preflight import preflight
 
-    pipeline = Pipeline(load_config(args.config))
-    with native_output_to(args.log):
-        ran = pipeline.run(only=args.only, start=args.start, until=args.until, force=args.force)
+    config = load_config(args.config)
+    if not args.no_check:
+        preflight(config, quiet=True)
+    pipeline = Pipeline(config)
+    ran = pipeline.run(only=args.only, start=args.start, until=args.until, force=args.force)
     print(f"ran {len(ran)} step(s): {', '.join(ran) or 'nothing to do'}")
+    print(f"log: {log_file_path()}; report: {Path(config['workspace']) / 'report.html'}")
+    return 0
+
+
+def _cmd_check(args) -> int:
+    from rdc.config import load_config
+    from rdc.preflight import preflight
+
+    report = preflight(load_config(args.config))
+    print(report.text())
+    return 0 if report.ok else 2
+
+
+def _cmd_metadata(args) -> int:
+    from rdc.io.telemetry import convert
+
+    target, table = convert(args.source, Path(args.telemetry), args.video and Path(args.video),
+                            args.out and Path(args.out), args.frames, args.fps, args.start, args.offset,
+                            args.altitude_offset, altitude=args.altitude, columns=args.columns,
+                            time_unit=args.time_unit, absolute=args.absolute)
+    print(f"{target}: {len(table)} frames, {int(table.location_valid.sum())} with a position")
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from rdc.config import load_config
+    from rdc.report_html import write_report
+
+    print(write_report(Path(load_config(args.config)["workspace"])))
     return 0
 
 
@@ -108,10 +177,8 @@ def _ranges(text: str | None) -> tuple:
 
 
 def _cmd_eval(args) -> int:
-    from tqdm import tqdm
-
     from rdc.eval.report import CLI_COLUMNS, evaluate
-    from rdc.log import console_stream
+    from rdc.progress import progress
 
     predictions = _named_paths(args.pred, "--pred")
     references = _named_paths(args.reference, "--reference")
@@ -119,7 +186,7 @@ def _cmd_eval(args) -> int:
     unknown = set(poses) - set(predictions) - set(references)
     if unknown:
         raise UserError(f"--pred-poses {sorted(unknown)[0]}: NAME must be one of the --pred names")
-    bar = lambda frames: tqdm(frames, desc="eval", unit="frame", file=console_stream(), disable=None)  # noqa: E731
+    bar = lambda frames: progress(frames, "eval", unit="frame", logger="rdc.eval")  # noqa: E731
     summary = evaluate(Path(args.dataset), predictions, Path(args.out), args.list and Path(args.list),
                        args.fpv and Path(args.fpv), args.min_depth, args.max_depth, args.scale,
                        args.interpolation, bar, poses, protocol=args.protocol, align=args.align,
@@ -138,15 +205,55 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+TOP_EXAMPLES = """examples:
+  rdc demo --out /tmp/demo                    # everything on a synthetic scene, checked against its truth
+  rdc synth --out /tmp/scene                  # a synthetic scene with exact truth
+  rdc check --config /tmp/scene/scene.yaml    # what is there, and the disk, memory and time to expect
+  rdc run --config /tmp/scene/scene.yaml      # every step that is stale or pending
+  rdc status --config /tmp/scene/scene.yaml
+
+every command: rdc COMMAND --help"""
+
+METADATA_EXAMPLES = """examples:
+  rdc metadata --from dji-srt Videos/DJI_0001.SRT --video Videos/DJI_0001.MP4
+  rdc metadata --from gpx track.gpx --video Videos/walk.mp4 --start 2024-05-01T10:02:03Z
+  rdc metadata --from csv flight.csv --video Videos/clip.mp4 --time-unit ms \\
+      --columns time=time_ms,latitude=lat,longitude=lon,altitude=alt"""
+
+
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("rdc")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def _run_epilog() -> str:
+    from rdc.pipeline import default_steps
+
+    steps = default_steps()
+    width = max(len(s.name) for s in steps)
+    lines = [f"  {i:2d}. {s.name:<{width}}  {s.doc}" for i, s in enumerate(steps, 1)]
+    return ("steps, in order (STEP for --only, --from, --until):\n" + "\n".join(lines) +
+            "\n\nexamples:\n  rdc run --config scene.yaml\n  rdc run --config scene.yaml --until register_lidar"
+            "\n  rdc run --config scene.yaml --only export --force")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="rdc", description="Rigid Depth Constructor: depth and odometry ground truth for your scene.")
+        prog="rdc", description="Rigid Depth Constructor: depth and odometry ground truth for your scene.",
+        formatter_class=_HelpFormatter, epilog=TOP_EXAMPLES)
     _add_common(parser, top=True)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser.add_argument("--version", action="version", version=f"rdc {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=lambda **kw: _Parser(formatter_class=_HelpFormatter, **kw))
 
-    run = sub.add_parser("run", help="run the pipeline steps that are stale or pending")
+    run = sub.add_parser("run", help="run the pipeline steps that are stale or pending", epilog=_run_epilog)
     _add_common(run)
     run.add_argument("--config", required=True, help="scene YAML file")
+    run.add_argument("--no-check", action="store_true", help="skip the pre-flight check (rdc check)")
     group = run.add_mutually_exclusive_group()
     group.add_argument("--only", metavar="STEP", help="run this step alone (even when done)")
     group.add_argument("--from", dest="start", metavar="STEP", help="start at this step")
@@ -154,7 +261,42 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--force", action="store_true", help="rerun the selected steps even when done")
     run.set_defaults(func=_cmd_run)
 
-    status = sub.add_parser("status", help="show every step as done, stale (why) or pending")
+    check = sub.add_parser("check", help="pre-flight: inputs, clouds, GPS, and the disk, memory and time to expect",
+                           epilog="example:\n  rdc check --config scene.yaml")
+    _add_common(check)
+    check.add_argument("--config", required=True, help="scene YAML file")
+    check.set_defaults(func=_cmd_check)
+
+    metadata = sub.add_parser("metadata", help="build a video's <stem>_metadata.csv from drone or phone telemetry",
+                              epilog=METADATA_EXAMPLES)
+    _add_common(metadata)
+    metadata.add_argument("telemetry", help="the telemetry file (.SRT, .gpx, .csv)")
+    metadata.add_argument("--from", dest="source", required=True, choices=("dji-srt", "gpx", "csv"),
+                          help="its format")
+    metadata.add_argument("--video", help="the video (its frames are counted, its fps and creation time read)")
+    metadata.add_argument("--frames", type=int, help="frame count, instead of --video")
+    metadata.add_argument("--fps", type=float, help="frame rate, instead of --video")
+    metadata.add_argument("--out", help="CSV to write (default: <video stem>_metadata.csv beside the video)")
+    metadata.add_argument("--start", help="the video's first frame in UTC (ISO 8601), for absolute times "
+                                          "(gpx, csv --time-unit iso); default: the video's creation time")
+    metadata.add_argument("--offset", type=float, default=0.0,
+                          help="seconds added to every frame's time before looking it up in the telemetry")
+    metadata.add_argument("--altitude-offset", type=float, default=0.0,
+                          help="metres added to every altitude (to the scan's vertical datum: docs/guide.md)")
+    metadata.add_argument("--altitude", choices=("abs", "rel"), default="abs",
+                          help="dji-srt: abs_alt, or rel_alt (height above take-off)")
+    metadata.add_argument("--columns", default="", help="csv: OURS=THEIRS for time, latitude, longitude, altitude")
+    metadata.add_argument("--time-unit", choices=("s", "ms", "us", "iso"), default="s", help="csv: the time column's unit")
+    metadata.add_argument("--absolute", action="store_true",
+                          help="csv: numeric times are since the Unix epoch, not since the video's start")
+    metadata.set_defaults(func=_cmd_metadata)
+
+    report = sub.add_parser("report", help="write the workspace's report.html again (rdc run writes it)")
+    _add_common(report)
+    report.add_argument("--config", required=True, help="scene YAML file")
+    report.set_defaults(func=_cmd_report)
+
+    status = sub.add_parser("status", help="show every step as done, running, stale (why) or pending")
     _add_common(status)
     status.add_argument("--config", required=True, help="scene YAML file")
     status.set_defaults(func=_cmd_status)
@@ -219,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--preset", choices=("small", "medium", "indoor"), default="small",
                        help="small/medium: an outdoor site with drone videos and GPS; indoor: a furnished room, "
                             "handheld rolled cameras, weak-texture walls, a wrong EXIF focal, no GPS")
-    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--seed", type=int, default=0, help="seed of the scene")
     synth.add_argument("--no-gps", action="store_true",
                        help="no position in the metadata nor the photos, the scan in a random similarity")
     synth.set_defaults(func=_cmd_synth)
@@ -227,12 +369,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rdc.log import setup_logging
+    import contextlib
+
+    from rdc.log import native_output_to, setup_logging
 
     args = build_parser().parse_args(argv)
-    setup_logging(args.verbose, args.log)
+    setup_logging(args.verbose, None)
     try:
-        return args.func(args)
+        log_file = _log_file(args)
+        setup_logging(args.verbose, log_file)
+        # Native libraries print to fd 1 and 2: into the log (or nowhere), on the terminal with -vv only.
+        with contextlib.nullcontext() if args.verbose >= 2 else native_output_to(log_file):
+            return args.func(args)
     except UserError as exc:
         print(f"rdc: error: {exc}", file=sys.stderr)
         return 2

@@ -145,4 +145,6 @@ def human(value, digits: int = 3) -> str:
     if magnitude < -4:
         return f"{number:.{digits - 1}e}"
     decimals = max(0, digits - 1 - magnitude)
-    return f"{number:.{decimals}f}"
+    text = f"{number:.{decimals}f}"
+    return text.rstrip("0").rstrip(".") if "." in text else text
+

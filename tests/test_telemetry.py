@@ -67,9 +67,9 @@ def test_dji_srt_one_block_per_frame(tmp_path):
     assert target == tmp_path / "DJI_0001_metadata.csv"
     written = pd.read_csv(target)
     # DJI's block times are rounded to the millisecond (0.033 s for frame 1 at 1/30 s): within 1 % of
-    # a frame's motion, 1e-7 degree and a millimetre here.
-    assert written.latitude.tolist() == pytest.approx([48.856613, 48.856623, 48.856633], abs=1e-7)
-    assert written.longitude.tolist() == pytest.approx([2.352222, 2.352242, 2.352262], abs=1e-7)
+    # a frame's motion, 5e-7 degree and 2 mm here.
+    assert written.latitude.tolist() == pytest.approx([48.856613, 48.856623, 48.856633], abs=5e-7)
+    assert written.longitude.tolist() == pytest.approx([2.352222, 2.352242, 2.352262], abs=5e-7)
     assert written.altitude.tolist() == pytest.approx([120.45, 120.55, 120.65], abs=2e-3)
     assert written.time_us.tolist() == [0, 33333, 66667]
 

@@ -53,9 +53,56 @@ def depth_range(occlusion_maps: list[np.ndarray]) -> tuple[float, float]:
     return float(max(near, 1e-3)), float(max(far, near * 1.5))
 
 
+LABELS = ("image", "ground truth", "blend", "occlusion depth")
+
+
+def _font_scale(cell_width: int) -> float:
+    return max(0.35, cell_width / 700)
+
+
+def put_label(image: np.ndarray, text: str, corner: tuple[int, int], scale: float) -> None:
+    """White text on a dark box, its top-left corner at `corner` (in place)."""
+    thickness = max(1, int(round(scale * 1.6)))
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    x, y = corner
+    pad = max(2, h // 4)
+    cv2.rectangle(image, (x, y), (min(x + w + 2 * pad, image.shape[1] - 1), min(y + h + base + 2 * pad, image.shape[0] - 1)),
+                  (0, 0, 0), -1)
+    cv2.putText(image, text, (x + pad, y + pad + h), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness, cv2.LINE_AA)
+
+
+def colour_bar(width: int, height: int, near_m: float, far_m: float, colormap: int) -> np.ndarray:
+    """The depth colour scale as an RGB strip: far on the left, near on the right (inverse depth)."""
+    t = np.linspace(0.0, 1.0, width)
+    depth = 1.0 / (1 / far_m + t * (1 / near_m - 1 / far_m))
+    return np.repeat(colorize(depth[None, :], near_m, far_m, colormap), height, axis=0)
+
+
+def _metres(value: float) -> str:
+    return f"{value:.3g} m" if value < 1000 else f"{value:,.0f} m"
+
+
+def draw_colour_bar(cell: np.ndarray, near_m: float, far_m: float, colormap: int) -> None:
+    """A colour bar with its far, middle and near depths along the bottom of `cell` (in place)."""
+    height, width = cell.shape[:2]
+    bar_h, margin = max(6, height // 24), max(4, width // 20)
+    scale = _font_scale(width) * 0.8
+    bar_w = width - 2 * margin
+    top = height - bar_h - margin
+    cell[top:top + bar_h, margin:margin + bar_w] = colour_bar(bar_w, bar_h, near_m, far_m, colormap)
+    middle = 1.0 / (0.5 / far_m + 0.5 / near_m)
+    (_, text_h), _ = cv2.getTextSize("0", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    for fraction, value in ((0.0, far_m), (0.5, middle), (1.0, near_m)):
+        text = _metres(value)
+        (text_w, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        x = int(np.clip(margin + fraction * bar_w - text_w / 2, 0, width - text_w - 6))
+        put_label(cell, text, (x, max(0, top - 2 * text_h - 6)), scale)
+
+
 def grid_frame(image_rgb: np.ndarray, depth_m: np.ndarray, occlusion_m: np.ndarray, near_m: float, far_m: float,
-               interpolated: bool) -> np.ndarray:
-    """2x2: image, ground truth (rainbow), blend, occlusion depth (bone); orange border if interpolated."""
+               interpolated: bool, name: str | None = None) -> np.ndarray:
+    """2x2: image, ground truth (rainbow), blend, occlusion depth (bone); each cell labelled, the frame
+    name on the image, a colour bar in metres on the ground truth; orange border if interpolated."""
     height, width = depth_m.shape
     half = (width // 2 // 2 * 2, height // 2 // 2 * 2)
     image = cv2.resize(image_rgb, (width, height), interpolation=cv2.INTER_AREA)
@@ -63,6 +110,14 @@ def grid_frame(image_rgb: np.ndarray, depth_m: np.ndarray, occlusion_m: np.ndarr
     blend = np.where(gt.any(axis=2, keepdims=True), (0.4 * image + 0.6 * gt).astype(np.uint8), image)
     occlusion = colorize(occlusion_m, near_m, far_m, cv2.COLORMAP_BONE)
     cells = [cv2.resize(c, half, interpolation=cv2.INTER_AREA) for c in (image, gt, blend, occlusion)]
+    scale = _font_scale(half[0])
+    for cell, label in zip(cells, LABELS):
+        put_label(cell, label + (" (interpolated pose)" if interpolated and label == "image" else ""), (4, 4), scale)
+    if name:
+        (_, text_h), _ = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        put_label(cells[0], name, (4, half[1] - 2 * text_h - 12), scale)
+    draw_colour_bar(cells[1], near_m, far_m, cv2.COLORMAP_RAINBOW)
+    draw_colour_bar(cells[3], near_m, far_m, cv2.COLORMAP_BONE)
     frame = np.vstack([np.hstack(cells[:2]), np.hstack(cells[2:])])
     if interpolated:
         border = max(4, frame.shape[1] // 160)

@@ -91,7 +91,7 @@ def default_output(video: Path) -> Path:
 
 def write_table(path: Path, table: pd.DataFrame) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    table.to_csv(path, index=False, float_format="%.9g")
+    table.to_csv(path, index=False, float_format="%.12g")
 
 
 def video_start_time_s(video: Path) -> float | None:

@@ -1,0 +1,302 @@
+"""`rdc check`: what the input holds and what a run will need, before any heavy step.
+
+Reads headers only (LAS/PLY headers, video containers, EXIF): a few seconds on any input. Reports
+the clouds (points, CRS, extent), the photo groups (photos, size, GPS), the videos (frames, fps,
+size, metadata CSV and its GPS coverage), the config's problems (rdc.validate), and estimates of
+the disk, memory and time a full run takes on this machine (`estimate`; the constants are
+measured, see COST). `rdc run` runs it first and stops when the disk cannot hold the run.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rdc.errors import UserError
+from rdc.log import human
+
+log = logging.getLogger("rdc.check")
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
+GB = 1e9
+
+# Costs measured on the `small` synthetic scene (rdc demo, 2 shared cores, 640x360 video frames and
+# photos, 24k-point mesh) and on benchmarks/occlusion.py; they scale with pixels and points as said.
+COST = {
+    "jpeg_bytes_per_px": 0.35,          # an extracted frame at jpeg_quality 95
+    "depth_bytes_per_px": 8.0,          # render_depth: ground truth + occlusion depth, float32 each
+    "export_bytes_per_px": 4.4,         # export: the image again + float32 depth
+    "cloud_bytes_per_point": 60.0,      # prepare_lidar's float32 copies (+ colours, normals)
+    "memory_bytes_per_cloud_point": 250.0,   # open3d cloud + KD-tree + normals while cleaning
+    "memory_bytes_per_mesh_point": 5000.0,   # Delaunay + graph cut: 5 GB at 1M points
+    "sfm_s_per_image_mpx": 6.0,         # SIFT + matching + mapping of a sampled frame, per megapixel
+    "localize_s_per_frame_mpx": 1.5,    # extraction + matching + PnP of a video frame
+    "render_s_per_frame_mpx": 4.0,      # occlusion + ground-truth depth of a frame
+    "export_s_per_frame_mpx": 0.4,      # copies, resizing, the visualization video
+    "mesh_s_per_point": 2.8e-4,         # Delaunay occlusion mesh (100k points 19 s, 1M 4.7 min)
+}
+MEASURED_ON_CORES = 2
+
+
+@dataclass
+class Report:
+    sections: list[tuple[str, list[str]]] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    estimate: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors
+
+    def text(self) -> str:
+        lines = []
+        for title, body in self.sections:
+            lines.append(title)
+            lines += [f"  {line}" for line in body] or ["  (none)"]
+        lines += [f"error: {e}" for e in self.errors] + [f"warning: {w}" for w in self.warnings]
+        lines.append("ready to run" if self.ok else "fix the errors above before `rdc run`")
+        return "\n".join(lines)
+
+    def summary(self) -> str:
+        e = self.estimate
+        return (f"check: {e.get('inputs', 'inputs')}; a full run needs about {e['disk_gb']:.1f} GB of disk "
+                f"({e['free_gb']:.0f} GB free), {e['memory_gb']:.1f} GB of memory ({e['memory_total_gb']:.0f} GB), "
+                f"{_duration(e['time_s'])} on {e['cores']} cores")
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+# --- the inputs ------------------------------------------------------------------------------------
+def _ply_header_points(path: Path) -> int | None:
+    with open(path, "rb") as f:
+        for _ in range(200):
+            line = f.readline().decode("ascii", "replace").strip()
+            if line.startswith("element vertex"):
+                return int(line.split()[-1])
+            if line == "end_header" or not line:
+                return None
+    return None
+
+
+def cloud_info(path: Path) -> dict:
+    """points, extent (m) and CRS from the header where the format has one."""
+    info = {"name": path.name, "bytes": path.stat().st_size, "points": None, "extent": None, "crs": None}
+    suffix = path.suffix.lower()
+    try:
+        if suffix in (".las", ".laz"):
+            import laspy
+
+            with laspy.open(str(path)) as reader:
+                header = reader.header
+                info["points"] = int(header.point_count)
+                info["extent"] = (np.asarray(header.maxs) - np.asarray(header.mins)).tolist()
+                crs = header.parse_crs()
+                info["crs"] = f"EPSG:{crs.to_epsg()}" if crs is not None and crs.to_epsg() else (crs and crs.name)
+        elif suffix == ".ply":
+            info["points"] = _ply_header_points(path)
+    except Exception as exc:  # the step that reads it says why, with its own message
+        info["error"] = f"header unreadable ({type(exc).__name__})"
+    return info
+
+
+def _photo_groups(pictures: Path) -> dict[str, list[Path]]:
+    if not pictures.is_dir():
+        return {}
+    groups = {}
+    loose = sorted(p for p in pictures.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if loose:
+        groups["pictures"] = loose
+    for folder in sorted(p for p in pictures.iterdir() if p.is_dir()):
+        images = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        if images:
+            groups[folder.name] = images
+    return groups
+
+
+def photo_group_info(name: str, images: list[Path]) -> dict:
+    from rdc.io.exif import read_exif
+
+    located, size = 0, None
+    for path in images:
+        try:
+            exif = read_exif(path)
+        except Exception:
+            continue
+        size = size or (exif["width"], exif["height"])
+        located += "latitude" in exif
+    return {"name": name, "photos": len(images), "size": size, "gps": located}
+
+
+def _videos(videos: Path) -> list[Path]:
+    from rdc.io.video import VIDEO_SUFFIXES
+
+    folders = [videos, videos / "no_groundtruth"]
+    return [p for folder in folders if folder.is_dir() for p in sorted(folder.iterdir())
+            if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES]
+
+
+def video_info(path: Path) -> dict:
+    """frames (the container's count), fps, size; its metadata CSV's rows and GPS coverage."""
+    import cv2
+    import pandas as pd
+
+    capture = cv2.VideoCapture(str(path))
+    info = {"name": path.name, "frames": int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0),
+            "fps": float(capture.get(cv2.CAP_PROP_FPS) or 0), "width": int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
+            "height": int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)), "opened": capture.isOpened(),
+            "metadata": None, "gps_share": 0.0}
+    capture.release()
+    csv = path.with_name(f"{path.stem}_metadata.csv")
+    if csv.is_file():
+        try:
+            table = pd.read_csv(csv)
+        except Exception:
+            table = None
+        if table is not None:
+            info["metadata"] = len(table)
+            columns = [c for c in (("latitude", "longitude"), ("x", "y")) if all(k in table for k in c)]
+            if columns:
+                located = table[list(columns[0])].notna().all(axis=1)
+                if "location_valid" in table:
+                    located &= table["location_valid"].fillna(0).astype(bool)
+                info["gps_share"] = float(located.mean()) if len(table) else 0.0
+    return info
+
+
+# --- the machine and the estimates ---------------------------------------------------------------
+def memory_bytes() -> tuple[float, float]:
+    """(total, available) memory from /proc/meminfo (0, 0 where there is none)."""
+    values = {}
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            key, _, rest = line.partition(":")
+            values[key] = float(rest.split()[0]) * 1024
+    except (OSError, ValueError, IndexError):
+        return 0.0, 0.0
+    return values.get("MemTotal", 0.0), values.get("MemAvailable", values.get("MemFree", 0.0))
+
+
+def free_disk_bytes(folder: Path) -> float:
+    folder = Path(folder).resolve()
+    while not folder.exists():
+        folder = folder.parent
+    return float(shutil.disk_usage(folder).free)
+
+
+def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config: dict) -> dict:
+    """Disk (workspace + output), peak memory and time of a full run, from COST."""
+    cloud_points = sum(c["points"] or c["bytes"] / 30 for c in clouds)  # ~30 bytes a point without a header
+    resolution = config.get("occlusion_mesh", {}).get("mesh_resolution_m") or 0.05
+    area = sum(float(np.prod(sorted(c["extent"])[1:])) for c in clouds if c["extent"])
+    mesh_points = min(cloud_points, 3 * area / resolution ** 2) if area else cloud_points
+    video_px = [(v["frames"], v["width"] * v["height"]) for v in videos]
+    photo_px = [(g["photos"], np.prod(g["size"]) if g["size"] else 0) for g in groups]
+    frame_px = sum(n * px for n, px in video_px + photo_px)
+    sampled = config.get("sample_frames", {}).get("total_frames") or 200
+    sampled_mpx = sum(n * px for n, px in photo_px) / 1e6 + sampled * max((px for _, px in video_px), default=0) / 1e6
+    disk = (frame_px * (COST["jpeg_bytes_per_px"] + COST["depth_bytes_per_px"] + COST["export_bytes_per_px"])
+            + cloud_points * COST["cloud_bytes_per_point"])
+    memory = max(cloud_points * COST["memory_bytes_per_cloud_point"], mesh_points * COST["memory_bytes_per_mesh_point"])
+    cores = os.cpu_count() or 1
+    speed = MEASURED_ON_CORES / min(cores, 8)  # the steps use every core, up to a point
+    seconds = speed * (sampled_mpx * COST["sfm_s_per_image_mpx"]
+                       + sum(n * px for n, px in video_px) / 1e6 * COST["localize_s_per_frame_mpx"]
+                       + frame_px / 1e6 * (COST["render_s_per_frame_mpx"] + COST["export_s_per_frame_mpx"])
+                       + mesh_points * COST["mesh_s_per_point"])
+    total_memory, available_memory = memory_bytes()
+    return {"disk_gb": disk / GB, "memory_gb": max(memory, 1e9) / GB, "time_s": seconds, "cores": cores,
+            "free_gb": free_disk_bytes(Path(config["workspace"])) / GB, "memory_total_gb": total_memory / GB,
+            "memory_available_gb": available_memory / GB, "mesh_points": mesh_points, "cloud_points": cloud_points}
+
+
+# --- the report ----------------------------------------------------------------------------------
+def _cloud_line(c: dict) -> str:
+    points = f"{human(c['points'])} points" if c["points"] else f"{human(c['bytes'] / 1e6)} MB"
+    extent = " x ".join(f"{human(v)}" for v in c["extent"]) + " m" if c["extent"] else "extent read by prepare_lidar"
+    crs = c["crs"] or "no CRS in the file (the config's crs is assumed)"
+    return f"{c['name']}: {points}, {extent}, {crs}" + (f" ({c['error']})" if c.get("error") else "")
+
+
+def _video_line(v: dict) -> str:
+    gps = (f"{v['name'][:-4]}_metadata.csv: {human(v['metadata'])} rows, GPS on {100 * v['gps_share']:.0f} %"
+           if v["metadata"] is not None else "no metadata CSV (no GPS; `rdc metadata` builds one from telemetry)")
+    return (f"{v['name']}: {human(v['frames'])} frames, {v['fps']:.3g} fps, {v['width']}x{v['height']}, "
+            f"{v['frames'] / max(v['fps'], 1e-9):.0f} s; {gps}")
+
+
+def _config_problems(config: dict, report: Report) -> None:
+    try:
+        from rdc.validate import ERROR, validate_config
+    except ImportError:
+        return
+    for problem in validate_config(config):
+        (report.errors if problem.severity == ERROR else report.warnings).append(str(problem))
+
+
+def preflight(config: dict, quiet: bool = False) -> Report:
+    """The report of `rdc check`; `quiet` (rdc run): logs the summary line only, and raises a UserError
+    when the estimated disk need exceeds the free space."""
+    source = Path(config["input"])
+    report = Report()
+    lidar = config.get("lidar", "auto") != "none"
+    clouds = [cloud_info(p) for p in _cloud_paths(source / "Lidar")] if lidar else []
+    groups = [photo_group_info(name, images) for name, images in _photo_groups(source / "Pictures").items()]
+    videos = [video_info(p) for p in _videos(source / "Videos")]
+    if not quiet:
+        _config_problems(config, report)
+    report.sections.append((f"clouds ({config.get('crs')} in the config)",
+                            [_cloud_line(c) for c in clouds] if lidar else ["lidar: none (the reconstruction's own points)"]))
+    report.sections.append(("photos", [f"{g['name']}: {human(g['photos'])} photos, "
+                                       f"{'x'.join(map(str, g['size'])) if g['size'] else 'size unknown'}, "
+                                       f"GPS in {g['gps']} of {g['photos']}" for g in groups]))
+    report.sections.append(("videos", [_video_line(v) for v in videos]))
+    for v in videos:
+        if not v["opened"]:
+            report.errors.append(f"{v['name']}: cannot open the video (unknown codec or broken file)")
+        elif v["metadata"] is not None and abs(v["metadata"] - v["frames"]) > 1:
+            report.warnings.append(f"{v['name']}: its metadata CSV has {v['metadata']} rows for about "
+                                   f"{v['frames']} frames (prepare_videos counts the decodable frames)")
+    if not groups and not videos:
+        report.errors.append(f"{source}: no photo in Pictures/ and no video in Videos/")
+    e = report.estimate = estimate(clouds, groups, videos, config)
+    e["inputs"] = (f"{len(clouds)} cloud(s) ({human(e['cloud_points'])} points), "
+                   f"{sum(g['photos'] for g in groups)} photos, {len(videos)} video(s) "
+                   f"({human(sum(v['frames'] for v in videos))} frames)")
+    report.sections.append((f"estimates for this machine ({e['cores']} cores, {e['memory_total_gb']:.0f} GB)", [
+        f"disk: {e['disk_gb']:.1f} GB (workspace + output; {e['free_gb']:.0f} GB free)",
+        f"memory: {e['memory_gb']:.1f} GB at the peak (occlusion mesh of ~{human(e['mesh_points'])} points; "
+        f"{e['memory_available_gb']:.0f} GB available)",
+        f"time: about {_duration(e['time_s'])} for a full run"]))
+    if e["disk_gb"] > e["free_gb"]:
+        report.errors.append(f"the run needs about {e['disk_gb']:.0f} GB and {config['workspace']} has "
+                             f"{e['free_gb']:.0f} GB free: free space, or set export.output_width")
+    if e["memory_total_gb"] and e["memory_gb"] > e["memory_available_gb"]:
+        report.warnings.append(f"the occlusion mesh may need {e['memory_gb']:.0f} GB, more than the "
+                               f"{e['memory_available_gb']:.0f} GB available: raise occlusion_mesh.mesh_resolution_m")
+    if quiet:
+        log.info(report.summary())
+        for warning in report.warnings:
+            log.warning(warning)
+        if report.errors:
+            raise UserError(report.errors[0])
+    return report
+
+
+def _cloud_paths(folder: Path) -> list[Path]:
+    from rdc.io.pointcloud import CLOUD_SUFFIXES
+
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in CLOUD_SUFFIXES)

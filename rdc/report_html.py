@@ -1,0 +1,286 @@
+"""`<workspace>/report.html`: one self-contained page (images inlined, no script from elsewhere) of a
+workspace: step timings, the sampling top view, the registration report and its verdict, the
+trajectories, the ground-truth coverage per sequence with a few overlays, and the evaluation summary
+when there is one. `rdc run` writes it at the end, `rdc report` on demand; it shows whatever steps
+have run so far, and says which have not.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rdc.log import human
+
+FILE = "report.html"
+OVERLAYS_PER_SEQUENCE = 2
+COVERAGE_FRAMES = 12  # frames sampled per sequence for the coverage figure
+
+STYLE = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0 auto;max-width:1180px;padding:0 24px 48px;color:#1d2430}
+h1{font-size:26px;margin:24px 0 4px} h2{font-size:20px;margin:32px 0 8px;border-bottom:1px solid #dde2ea;padding-bottom:4px}
+.meta{color:#5a6576;font-size:13px} table{border-collapse:collapse;font-size:14px;margin:8px 0}
+td,th{padding:4px 10px;border-bottom:1px solid #e6e9ef;text-align:left;vertical-align:top} th{background:#f4f6f9}
+td.num{text-align:right;font-variant-numeric:tabular-nums} .bar{background:#4c78a8;height:10px;border-radius:2px}
+img{max-width:min(100%,760px);border:1px solid #dde2ea;border-radius:4px} figure{margin:8px 0 16px} figcaption{font-size:13px;color:#5a6576}
+.grid{display:grid;grid-template-columns:repeat(auto-fill,minmax(360px,1fr));gap:12px} .grid img{max-width:100%}
+td.barcell{width:180px} .wide img{max-width:100%}
+.verdict{display:inline-block;padding:2px 10px;border-radius:12px;font-weight:600;color:#fff}
+.strong{background:#2e8b57} .weak{background:#d2691e} .unverified,.missing{background:#8a8f98}
+.note{color:#5a6576;font-style:italic} nav a{margin-right:12px;font-size:14px}
+"""
+
+# Marks every image that decoded on the body, for a headless browser to check (tests/test_report_html.py).
+CHECK_SCRIPT = """
+window.addEventListener('load',function(){var i=[].slice.call(document.images);
+document.body.dataset.images=i.length;document.body.dataset.broken=i.filter(function(x){return !x.naturalWidth}).length;});
+"""
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _esc(value) -> str:
+    return html.escape(str(value))
+
+
+def data_uri(path: Path) -> str | None:
+    if not path.is_file():
+        return None
+    kind = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}.get(path.suffix.lower(), "image/png")
+    return f"data:{kind};base64,{base64.b64encode(path.read_bytes()).decode()}"
+
+
+def _figure(uri: str | None, caption: str) -> str:
+    if uri is None:
+        return f'<p class="note">{_esc(caption)}: not written yet</p>'
+    return f'<figure><img src="{uri}" alt="{_esc(caption)}"><figcaption>{_esc(caption)}</figcaption></figure>'
+
+
+def _table(header: list[str], rows: list[list], numeric: set[int] = frozenset()) -> str:
+    head = "".join(f"<th>{_esc(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f'<td class="num">{c}</td>' if i in numeric else
+                                   f'<td class="barcell">{c}</td>' if str(c).startswith('<div class="bar"') else f"<td>{c}</td>"
+                                   for i, c in enumerate(row)) + "</tr>" for row in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+# --- sections ------------------------------------------------------------------------------------
+def manifests(workspace: Path) -> dict[str, dict]:
+    from rdc.pipeline import default_steps
+
+    found = {}
+    for step in default_steps():
+        manifest = _read_json(workspace / ".rdc" / f"{step.name}.json")
+        found[step.name] = manifest
+    return found
+
+
+def _report_summary(report: dict, limit: int = 4) -> str:
+    plain = {k: v for k, v in report.items() if isinstance(v, (int, float, str, bool)) and not isinstance(v, bool)}
+    return _esc(human(dict(list(plain.items())[:limit])))
+
+
+def timings_section(steps: dict[str, dict]) -> str:
+    longest = max((m["wall_s"] for m in steps.values() if m), default=1.0) or 1.0
+    rows = []
+    for name, manifest in steps.items():
+        if manifest is None:
+            rows.append([_esc(name), '<span class="note">not run</span>', "", "", ""])
+            continue
+        width = 100 * manifest["wall_s"] / longest
+        rows.append([_esc(name), _esc(manifest.get("started", "")), _esc(_seconds(manifest["wall_s"])),
+                     f'<div class="bar" style="width:{width:.0f}%;min-width:2px"></div>',
+                     _report_summary(manifest.get("report", {}))])
+    total = sum(m["wall_s"] for m in steps.values() if m)
+    return (f'<h2 id="timings">Steps</h2><p>{sum(1 for m in steps.values() if m)} of {len(steps)} steps done, '
+            f"{_esc(_seconds(total))} in all.</p>" + _table(["step", "started", "wall time", "", "figures"], rows, {2}))
+
+
+def _seconds(value: float) -> str:
+    minutes, seconds = divmod(value, 60)
+    return f"{int(minutes)} min {seconds:02.0f} s" if minutes else f"{value:.1f} s"
+
+
+def sampling_section(workspace: Path) -> str:
+    return ('<h2 id="sampling">Frame sampling</h2>'
+            + _figure(data_uri(workspace / "sampling" / "top_view.png"), "sampling/top_view.png: the frames chosen for the SfM"))
+
+
+def verdict_badge(status: str) -> str:
+    return f'<span class="verdict {_esc(status)}">{_esc(status)}</span>'
+
+
+def registration_section(workspace: Path) -> str:
+    folder = workspace / "registration"
+    if not (folder / "report.json").is_file() and (workspace / "registration.rejected" / "report.json").is_file():
+        folder = workspace / "registration.rejected"
+    report = _read_json(folder / "report.json")
+    if report is None:
+        return '<h2 id="registration">Registration</h2><p class="note">register_lidar has not run.</p>'
+    verdict = report.get("verdict", {})
+    rows = [[_esc(k), _esc(human(report[k]))] for k in
+            ("method", "refinement_chosen", "scale", "residual_median_m", "residual_p90_m",
+             "overlap_model_in_lidar", "overlap_lidar_near_model", "photos_checked") if k in report]
+    rows += [[_esc(f"verdict: {k}"), _esc(human(verdict[k]))] for k in
+             ("photos_with_evidence", "photos_confirmed", "median_error_px") if k in verdict]
+    reasons = "".join(f"<li>{_esc(r)}</li>" for r in verdict.get("reasons", []))
+    uncovered = "".join(f"<li>{_esc(u if isinstance(u, str) else human(u))}</li>" for u in report.get("uncovered_areas", [])[:8])
+    overlays = sorted((folder / "overlays").glob("*.jpg"))
+    return (f'<h2 id="registration">Registration {verdict_badge(verdict.get("status", "missing"))}</h2>'
+            f"<p>{_esc(folder.name)}/report.json" + (" (rejected: the run stopped here)" if folder.name.endswith("rejected") else "")
+            + "</p>" + _table(["", "value"], rows, {1})
+            + (f"<p>Why:</p><ul>{reasons}</ul>" if reasons else "")
+            + (f"<p>Seen by the cameras, not scanned:</p><ul>{uncovered}</ul>" if uncovered else "")
+            + '<div class="wide">' + _figure(data_uri(folder / "report.png"), "registration/report.png") + "</div>"
+            + '<div class="grid">' + "".join(_figure(data_uri(p), f"overlays/{p.name}: photo | scan render | blend")
+                                             for p in overlays) + "</div>")
+
+
+def trajectories_section(workspace: Path) -> str:
+    plots = sorted((workspace / "trajectories").glob("*/trajectory.png"))
+    if not plots:
+        return '<h2 id="trajectories">Trajectories</h2><p class="note">filter_trajectories has not run.</p>'
+    return ('<h2 id="trajectories">Trajectories</h2><div class="grid">'
+            + "".join(_figure(data_uri(p), f"{p.parent.name}: outliers and interpolated frames") for p in plots) + "</div>")
+
+
+def coverage(depth_dir: Path, frames: int = COVERAGE_FRAMES) -> dict:
+    """Share of pixels with ground truth over an even sample of a sequence's depth maps."""
+    names = sorted(depth_dir.glob("*.npy"))
+    picked = names[:: max(1, len(names) // frames)][:frames]
+    shares = [float(np.mean(np.isfinite(d) & (d > 0))) for d in (np.load(p) for p in picked)]
+    return {"frames": len(names), "mean": float(np.mean(shares)) if shares else 0.0,
+            "min": float(np.min(shares)) if shares else 0.0, "max": float(np.max(shares)) if shares else 0.0}
+
+
+def overlay_png(image_path: Path, depth: np.ndarray) -> str | None:
+    """The image with its ground truth (inverse depth, rainbow) blended on it, as a PNG data URI."""
+    import cv2
+
+    from rdc.io.visualize import colorize, read_rgb
+
+    try:
+        rgb = read_rgb(image_path)
+    except FileNotFoundError:
+        return None
+    rgb = cv2.resize(rgb, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_AREA)
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if not len(valid):
+        return None
+    near, far = np.quantile(valid, [0.02, 0.98])
+    gt = colorize(depth, float(near), float(max(far, near * 1.5)), cv2.COLORMAP_RAINBOW, dilate_px=1)
+    blend = np.where(gt.any(axis=2, keepdims=True), (0.35 * rgb + 0.65 * gt).astype(np.uint8), rgb)
+    ok, png = cv2.imencode(".png", cv2.cvtColor(np.hstack([rgb, blend]), cv2.COLOR_RGB2BGR))
+    return f"data:image/png;base64,{base64.b64encode(png.tobytes()).decode()}" if ok else None
+
+
+def _frame_images(workspace: Path, sequence: str) -> dict[str, Path]:
+    """frame name -> image of a sequence (a video's extracted frames or a photo group's links)."""
+    for folder in (workspace / "videos" / sequence / "frames", workspace / "pictures" / sequence):
+        if folder.is_dir():
+            return {p.stem: p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".tif")}
+    return {}
+
+
+def ground_truth_section(workspace: Path) -> str:
+    sequences = sorted(p for p in (workspace / "depth").glob("*") if p.is_dir())
+    if not sequences:
+        return '<h2 id="groundtruth">Ground truth</h2><p class="note">render_depth has not run.</p>'
+    rows, figures = [], []
+    for folder in sequences:
+        stats = coverage(folder)
+        rows.append([_esc(folder.name), human(stats["frames"]), f"{100 * stats['mean']:.1f} %",
+                     f"{100 * stats['min']:.1f} - {100 * stats['max']:.1f} %"])
+        images = _frame_images(workspace, folder.name)
+        depth_files = sorted(folder.glob("*.npy"))
+        for path in depth_files[:: max(1, len(depth_files) // OVERLAYS_PER_SEQUENCE)][:OVERLAYS_PER_SEQUENCE]:
+            uri = overlay_png(images[path.stem], np.load(path)) if path.stem in images else None
+            if uri:
+                figures.append(_figure(uri, f"{folder.name}/{path.stem}: image | ground truth on it (inverse depth: near violet, far red)"))
+    return ('<h2 id="groundtruth">Ground truth</h2><p>Share of pixels with ground truth, over '
+            f"{COVERAGE_FRAMES} frames spread over each sequence.</p>"
+            + _table(["sequence", "frames", "pixels with GT (mean)", "range"], rows, {1, 2, 3})
+            + '<div class="grid">' + "".join(figures) + "</div>")
+
+
+def markdown_table(text: str) -> str:
+    """The pipe tables and paragraphs of an rdc eval summary.md as HTML (nothing else is needed)."""
+    out, table = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not all(set(c) <= set("-: ") for c in cells):
+                table.append(cells)
+            continue
+        if table:
+            out.append(_table(table[0], [[_esc(c) for c in row] for row in table[1:]], set(range(1, len(table[0])))))
+            table = []
+        if line.startswith("#"):
+            out.append(f"<h3>{_esc(line.lstrip('#').strip())}</h3>")
+        elif line.strip() and not line.startswith("!["):
+            out.append(f"<p>{_esc(line)}</p>")
+    return "".join(out)
+
+
+def eval_section(workspace: Path, eval_dirs: list[Path]) -> str:
+    subset = _read_json(workspace / "eval_subset" / "report.json")
+    parts = []
+    if subset:
+        parts.append(f"<p>eval_subset: {_esc(human({k: v for k, v in subset.items() if not isinstance(v, (dict, list))}))}</p>")
+    summary = next((d / "summary.md" for d in eval_dirs if (d / "summary.md").is_file()), None)
+    if summary is not None:
+        parts.append(f"<p>{_esc(summary)}</p>" + markdown_table(summary.read_text()))
+    if not parts:
+        return ""
+    return '<h2 id="eval">Evaluation</h2>' + "".join(parts)
+
+
+def render(workspace: Path, eval_dirs: list[Path] = (), title: str | None = None) -> str:
+    workspace = Path(workspace)
+    steps = manifests(workspace)
+    sections = [timings_section(steps), sampling_section(workspace), registration_section(workspace),
+                trajectories_section(workspace), ground_truth_section(workspace),
+                eval_section(workspace, list(eval_dirs))]
+    nav = "".join(f'<a href="#{i}">{n}</a>' for i, n in (("timings", "steps"), ("sampling", "sampling"),
+                                                         ("registration", "registration"), ("trajectories", "trajectories"),
+                                                         ("groundtruth", "ground truth"), ("eval", "evaluation")))
+    heading = _esc(title or f"rdc report: {workspace}")
+    return (f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{heading}</title>"
+            f"<style>{STYLE}</style><script>{CHECK_SCRIPT}</script></head><body><h1>{heading}</h1>"
+            f'<p class="meta">written {time.strftime("%Y-%m-%d %H:%M:%S")} by rdc {_esc(_version())}</p>'
+            f"<nav>{nav}</nav>{''.join(sections)}</body></html>")
+
+
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("rdc")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def default_eval_dirs(workspace: Path) -> list[Path]:
+    """Where an evaluation's summary.md usually is: `rdc demo`'s report/ beside the workspace."""
+    return [workspace / "report", workspace.parent / "report"]
+
+
+def write_report(workspace: Path, eval_dirs: list[Path] | None = None, target: Path | None = None) -> Path:
+    """Write the page (default `<workspace>/report.html`) and return its path."""
+    workspace = Path(workspace)
+    target = Path(target) if target else workspace / FILE
+    text = render(workspace, default_eval_dirs(workspace) if eval_dirs is None else eval_dirs)
+    tmp = target.with_name(f".tmp-{target.name}")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(target)
+    return target
