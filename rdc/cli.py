@@ -67,10 +67,25 @@ def _cmd_run(args) -> int:
     if not args.no_check:
         preflight(config, quiet=True)
     pipeline = Pipeline(config)
-    ran = pipeline.run(only=args.only, start=args.start, until=args.until, force=args.force)
+    try:
+        ran = pipeline.run(only=args.only, start=args.start, until=args.until, force=args.force)
+    finally:  # a stopped run too: the page shows what ran, and a rejected registration's report
+        page = _write_report(Path(config["workspace"]))
     print(f"ran {len(ran)} step(s): {', '.join(ran) or 'nothing to do'}")
-    print(f"log: {log_file_path()}; report: {Path(config['workspace']) / 'report.html'}")
+    print(f"report: {page}; log: {log_file_path()}")
     return 0
+
+
+def _write_report(workspace: Path, eval_dirs: list[Path] | None = None) -> Path | None:
+    from rdc.report_html import write_report
+
+    if not workspace.is_dir():
+        return None
+    try:
+        return write_report(workspace, eval_dirs)
+    except Exception as exc:  # the page is a convenience: never the reason a run fails
+        log.warning(f"report.html not written: {type(exc).__name__}: {exc}")
+        return None
 
 
 def _cmd_check(args) -> int:
@@ -151,8 +166,9 @@ def _cmd_demo(args) -> int:
     from rdc.demo import run_demo
 
     result = run_demo(Path(args.out), seed=args.seed)
+    page = _write_report(Path(args.out) / "workspace", [Path(args.out) / "report"])
     print((Path(args.out) / "demo_report.md").read_text())
-    print(f"reports: {Path(args.out) / 'demo_report.md'}, {Path(args.out) / 'report' / 'summary.md'}")
+    print(f"reports: {Path(args.out) / 'demo_report.md'}, {Path(args.out) / 'report' / 'summary.md'}, {page}")
     return 0 if result else 1
 
 

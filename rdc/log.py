@@ -143,7 +143,7 @@ def human(value, digits: int = 3) -> str:
     if magnitude >= digits:
         return f"{round(number):,}"
     if magnitude < -4:
-        return f"{number:.{digits - 1}e}"
+        return f"{number:.{digits}g}"
     decimals = max(0, digits - 1 - magnitude)
     text = f"{number:.{decimals}f}"
     return text.rstrip("0").rstrip(".") if "." in text else text

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sqlite3
 import threading
 import time
@@ -31,6 +32,15 @@ def _on_terminal() -> bool:
         return bool(stream.isatty())
     except (AttributeError, ValueError):
         return False
+
+
+def _columns() -> int | None:
+    """None when the terminal knows its size (tqdm follows it), else 100 (a pseudo-terminal of size 0,
+    on which tqdm would draw nothing)."""
+    try:
+        return None if os.get_terminal_size(console_stream().fileno()).columns > 0 else 100
+    except (AttributeError, OSError, ValueError):
+        return 100
 
 
 def _elapsed(seconds: float) -> str:
@@ -55,8 +65,10 @@ class Progress:
         if _on_terminal():
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=True,
-                             file=console_stream(), mininterval=0.5)
+            columns = _columns()
+            self._bar = tqdm(total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=columns is None,
+                             ncols=columns, nrows=None if columns is None else 24, file=console_stream(),
+                             mininterval=0.5)
 
     def __iter__(self):
         try:

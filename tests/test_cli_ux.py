@@ -181,3 +181,21 @@ def test_pinhole_export_matches_a_pinhole_rendering(tmp_path):
     error = np.abs(undistorted[inside] / truth[inside] - 1)
     assert np.median(error) < 0.002 and error.max() < 0.008
     assert np.abs(depth / truth - 1).max() > 3 * error.max()
+
+
+def readme_set_up_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    set_up = text[text.index("## Set up"):text.index("## Use")]
+    return [block.strip() for block in re.findall(r"```bash\n(.*?)```", set_up, re.S)]
+
+
+def test_ci_runs_exactly_the_readme_commands():
+    commands = readme_set_up_commands()
+    assert len(commands) == 2  # install, test
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert ci[-2:] == commands
+
+
+def test_licence_is_mit():
+    text = (ROOT / "LICENSE").read_text()
+    assert text.startswith("MIT License") and "WITHOUT WARRANTY OF ANY KIND" in text

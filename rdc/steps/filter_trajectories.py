@@ -27,6 +27,7 @@ from rdc.geometry.camera import CameraModel
 from rdc.io.colmap import model_poses, poses_only_model, write_model
 from rdc.io.metadata import read_table
 from rdc.plotting import pyplot
+from rdc.log import human
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.filter_trajectories")
@@ -176,7 +177,7 @@ def run(ctx: Context) -> None:
         counts = {s: int((status == s).sum()) for s in ("registered", "interpolated", "not_registered")}
         counts["outliers"] = int(result["outliers"].sum())
         ctx.report[video] = counts
-        log.info(f"{video}: {counts}")
+        log.info(f"{video}: {human(counts)}")
 
 
 STEP = Step(

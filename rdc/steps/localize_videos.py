@@ -35,6 +35,7 @@ from rdc.io.colmap import CPU, cam_from_world, extract_camera_group, extraction_
 from rdc.io.colmap import poses_only_model, write_model
 from rdc.io.metadata import read_table
 from rdc.io.video import SequentialFrameReader
+from rdc.log import human
 from rdc.step import Context, Step, unit_key
 from rdc.workspace import digest
 
@@ -239,8 +240,8 @@ def refine_video_camera(camera: CameraModel, observations: ObservationLog, poses
     colmap_camera = refined.to_pycolmap()
     for name, pose, xy, xyz in observations:
         poses[name] = refine_pose(colmap_camera, pose, xy, xyz)
-    log.info(f"camera refined on {len(sample)} frames: {camera.params} -> "
-             f"{tuple(round(p, 5) for p in refined.params)}")
+    log.info(f"camera refined on {len(sample)} frames: {human(list(camera.params), 6)} -> "
+             f"{human(list(refined.params), 6)}")
     return refined
 
 
