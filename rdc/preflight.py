@@ -25,20 +25,23 @@ log = logging.getLogger("rdc.check")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 GB = 1e9
 
-# Costs measured on the `small` synthetic scene (rdc demo, 2 shared cores, 640x360 video frames and
-# photos, 24k-point mesh) and on benchmarks/occlusion.py; they scale with pixels and points as said.
+# Costs measured on the `small` synthetic scene (`rdc run`, 2 cores shared with other jobs, 148 frames
+# of 640x480, a 200k-point scan, 126k mesh points; docs/guide.md, "What a 4K video costs"). They scale
+# with the pixels each step works on: SIFT at most sfm.max_image_size, the registration's renders at
+# most 1024 px, the depth maps and the export at full size.
 COST = {
-    "jpeg_bytes_per_px": 0.35,          # an extracted frame at jpeg_quality 95
-    "depth_bytes_per_px": 8.0,          # render_depth: ground truth + occlusion depth, float32 each
-    "export_bytes_per_px": 4.4,         # export: the image again + float32 depth
+    "jpeg_bytes_per_px": 0.27,          # an extracted frame at jpeg_quality 95 (workspace/videos)
+    "depth_bytes_per_px": 7.7,          # render_depth: ground truth + occlusion depth, float32 each
+    "export_bytes_per_px": 4.4,         # export: the image again + float32 depth (+ the video)
     "cloud_bytes_per_point": 60.0,      # prepare_lidar's float32 copies (+ colours, normals)
     "memory_bytes_per_cloud_point": 250.0,   # open3d cloud + KD-tree + normals while cleaning
     "memory_bytes_per_mesh_point": 5000.0,   # Delaunay + graph cut: 5 GB at 1M points
-    "sfm_s_per_image_mpx": 6.0,         # SIFT + matching + mapping of a sampled frame, per megapixel
-    "localize_s_per_frame_mpx": 1.5,    # extraction + matching + PnP of a video frame
-    "render_s_per_frame_mpx": 4.0,      # occlusion + ground-truth depth of a frame
-    "export_s_per_frame_mpx": 0.4,      # copies, resizing, the visualization video
-    "mesh_s_per_point": 2.8e-4,         # Delaunay occlusion mesh (100k points 19 s, 1M 4.7 min)
+    "sfm_s_per_image_mpx": 8.0,         # SIFT + exhaustive matching + mapping, per sampled image
+    "localize_s_per_frame_mpx": 1.65,   # extraction + matching + PnP of a video frame
+    "register_s_per_photo_mpx": 14.0,   # register_lidar: a verified photo's render + matching
+    "render_s_per_frame_mpx": 1.2,      # occlusion + ground-truth depth of a frame
+    "export_s_per_frame_mpx": 0.45,     # copies, the visualization video
+    "mesh_s_per_point": 1.5e-4,         # Delaunay occlusion mesh (benchmarks/occlusion.py: 1M points 4.7 min)
 }
 MEASURED_ON_CORES = 2
 
@@ -195,25 +198,41 @@ def free_disk_bytes(folder: Path) -> float:
     return float(shutil.disk_usage(folder).free)
 
 
+def _capped_mpx(pixels: float, aspect: float, longest_side: int) -> float:
+    """Megapixels of an image of `pixels` once its long side is at most `longest_side`."""
+    cap = longest_side ** 2 / max(aspect, 1 / aspect) if aspect else pixels
+    return min(pixels, cap) / 1e6
+
+
 def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config: dict) -> dict:
     """Disk (workspace + output), peak memory and time of a full run, from COST."""
     cloud_points = sum(c["points"] or c["bytes"] / 30 for c in clouds)  # ~30 bytes a point without a header
-    resolution = config.get("occlusion_mesh", {}).get("mesh_resolution_m") or 0.05
+    resolution = config.get("occlusion_mesh", {}).get("mesh_resolution_m") or 0.0
     area = sum(float(np.prod(sorted(c["extent"])[1:])) for c in clouds if c["extent"])
-    mesh_points = min(cloud_points, 3 * area / resolution ** 2) if area else cloud_points
-    video_px = [(v["frames"], v["width"] * v["height"]) for v in videos]
-    photo_px = [(g["photos"], np.prod(g["size"]) if g["size"] else 0) for g in groups]
-    frame_px = sum(n * px for n, px in video_px + photo_px)
+    mesh_points = min(cloud_points, 3 * area / resolution ** 2) if area and resolution else cloud_points
+    videos_px = [(v["frames"], v["width"] * v["height"], v["width"] / max(v["height"], 1)) for v in videos]
+    photos_px = [(g["photos"], float(np.prod(g["size"])) if g["size"] else 0.0,
+                  g["size"][0] / g["size"][1] if g["size"] else 1.0) for g in groups]
+    frame_px = sum(n * px for n, px, _ in videos_px + photos_px)
+    sift_side = config.get("sfm", {}).get("max_image_size") or 1600
     sampled = config.get("sample_frames", {}).get("total_frames") or 200
-    sampled_mpx = sum(n * px for n, px in photo_px) / 1e6 + sampled * max((px for _, px in video_px), default=0) / 1e6
-    disk = (frame_px * (COST["jpeg_bytes_per_px"] + COST["depth_bytes_per_px"] + COST["export_bytes_per_px"])
+    photo_count = sum(n for n, _, _ in photos_px)
+    video_sample = max(0, sampled - photo_count) if videos_px else 0
+    sift = [(n, _capped_mpx(px, a, sift_side)) for n, px, a in photos_px] + \
+           [(min(video_sample, sum(n for n, _, _ in videos_px)), max(_capped_mpx(px, a, sift_side) for _, px, a in videos_px))
+            if videos_px else (0, 0.0)]
+    verified = min(config.get("register_lidar", {}).get("verify_photos") or 30, sampled)
+    render_mpx = max((_capped_mpx(px, a, 1024) for _, px, a in photos_px + videos_px), default=0.0)
+    export_factor = 2 if config.get("export", {}).get("undistort") else 1
+    disk = (frame_px * (COST["jpeg_bytes_per_px"] + COST["depth_bytes_per_px"] + export_factor * COST["export_bytes_per_px"])
             + cloud_points * COST["cloud_bytes_per_point"])
     memory = max(cloud_points * COST["memory_bytes_per_cloud_point"], mesh_points * COST["memory_bytes_per_mesh_point"])
     cores = os.cpu_count() or 1
     speed = MEASURED_ON_CORES / min(cores, 8)  # the steps use every core, up to a point
-    seconds = speed * (sampled_mpx * COST["sfm_s_per_image_mpx"]
-                       + sum(n * px for n, px in video_px) / 1e6 * COST["localize_s_per_frame_mpx"]
-                       + frame_px / 1e6 * (COST["render_s_per_frame_mpx"] + COST["export_s_per_frame_mpx"])
+    seconds = speed * (sum(n * mpx for n, mpx in sift) * COST["sfm_s_per_image_mpx"]
+                       + sum(n * _capped_mpx(px, a, sift_side) for n, px, a in videos_px) * COST["localize_s_per_frame_mpx"]
+                       + verified * render_mpx * COST["register_s_per_photo_mpx"]
+                       + frame_px / 1e6 * (COST["render_s_per_frame_mpx"] + export_factor * COST["export_s_per_frame_mpx"])
                        + mesh_points * COST["mesh_s_per_point"])
     total_memory, available_memory = memory_bytes()
     return {"disk_gb": disk / GB, "memory_gb": max(memory, 1e9) / GB, "time_s": seconds, "cores": cores,
