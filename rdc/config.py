@@ -227,6 +227,8 @@ SCHEMA: dict[str, Any] = {
         "output_width": _opt(0, int, "resize images to this width (depth min-pooled, intrinsics scaled; "
                              "0: native size)", min=0),
         "video": _opt(True, bool, "write visualization.mp4 per sequence (image, depth, blend, occlusion)"),
+        "undistort": _opt(False, bool, "also write <sequence>_pinhole/: images and depth resampled into a "
+                          "PINHOLE camera (no lens distortion), its intrinsics, the same poses"),
     },
     "eval_subset": {
         "min_displacement_m": _opt(0.01, float, "frames moving less than this to the next one are left out "

@@ -146,5 +146,6 @@ def human(value, digits: int = 3) -> str:
         return f"{number:.{digits}g}"
     decimals = max(0, digits - 1 - magnitude)
     text = f"{number:.{decimals}f}"
-    return text.rstrip("0").rstrip(".") if "." in text else text
+    short = text.rstrip("0").rstrip(".") if "." in text else text
+    return short if float(short) == number else text  # 2.0 -> "2", but 2.996 -> "3.00"
 

@@ -31,7 +31,9 @@ from rdc.io.dataset_yaml import FILE as DATASET_YAML, describe, write_dataset_ya
 from rdc.io.metadata import read_table
 from rdc.io.poses import write_poses_txt
 from rdc.io.video import VideoWriter
+from rdc.io.undistort import undistort_sequence
 from rdc.io.visualize import depth_range, grid_frame, min_pool_depth, read_rgb, resized_camera
+from rdc.progress import progress
 from rdc.step import Context, Step
 from rdc.units import read_metric_reference
 from rdc.workspace import remove_path
@@ -81,7 +83,7 @@ def export_sequence(target: Path, names: list[str], images: list[Path], poses: l
         near, far = depth_range([np.load(depth_dir / "occlusion" / f"{n}.npy") for n, _, _ in rendered[::10]])
         video = VideoWriter(target / "visualization.mp4", fps, out_camera.width // 2 * 2, out_camera.height // 2 * 2)
     try:
-        for name, image, frame_status in rendered:
+        for name, image, frame_status in progress(rendered, f"export: {target.name}", unit="frame", logger="rdc.export"):
             depth = np.load(depth_dir / f"{name}.npy")
             occlusion = np.load(depth_dir / "occlusion" / f"{name}.npy") if video else None
             if out_camera is camera:
@@ -98,7 +100,7 @@ def export_sequence(target: Path, names: list[str], images: list[Path], poses: l
             if section["kitti_png"]:
                 cv2.imwrite(str(target / f"{name}.png"), kitti_png(depth))
             if video:
-                frame = grid_frame(rgb, depth, occlusion, near, far, frame_status == "interpolated")
+                frame = grid_frame(rgb, depth, occlusion, near, far, frame_status == "interpolated", f"{target.name}/{name}")
                 video.write_rgb(frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2])
     finally:
         if video:
@@ -132,6 +134,8 @@ def run(ctx: Context) -> None:
         exported[video] = export_sequence(target, table.name.tolist(), [ws / i for i in table.image], poses,
                                           camera, ctx.read("depth") / video, table, frames.status.to_numpy(),
                                           ctx.section, video_fps(table))
+        if ctx.section.get("undistort"):  # <sequence>_pinhole/ beside it (rdc.io.undistort)
+            undistort_sequence(target)
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     all_poses = model_poses(model)
     for group, names in photo_groups(model).items():
@@ -142,6 +146,8 @@ def run(ctx: Context) -> None:
             target, [Path(n).stem for n in names], [ws / n for n in names],
             [lidar_from_model.transform_cam_from_world(all_poses[n]) for n in names], camera,
             ctx.read("depth") / group, None, None, ctx.section, PHOTO_VIDEO_FPS)
+        if ctx.section.get("undistort"):
+            undistort_sequence(target)
     (out / "exported.txt").write_text("".join(f"{name} {count}\n" for name, count in exported.items()))
     groups = photo_groups(model)
     kinds = {name: ("photos" if name in groups else "video", count) for name, count in exported.items()}
