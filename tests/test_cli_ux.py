@@ -18,6 +18,23 @@ ROOT = Path(__file__).resolve().parents[1]
 GLOG_LINE = re.compile(r"^[IWE]\d{8} [\d:.]+ +\d+ \w+\.cc:\d+\]", re.M)
 
 
+@pytest.fixture(autouse=True)
+def fresh_logging():
+    """Each test here sets up logging as a command would; afterwards the "rdc" logger (and COLMAP's log
+    level) is as pytest found it."""
+    import pycolmap
+
+    native_level = pycolmap.logging.minloglevel
+    yield
+    pycolmap.logging.minloglevel = native_level
+    root = logging.getLogger("rdc")
+    for handler in list(root.handlers):
+        root.removeHandler(handler)
+        handler.close()
+    root.propagate = True
+    root.setLevel(logging.NOTSET)
+
+
 @pytest.fixture
 def two_images(tmp_path):
     rng = np.random.default_rng(0)
@@ -52,7 +69,6 @@ def test_native_lines_on_the_terminal_with_vv(two_images, tmp_path, capfd):
     setup_logging(2, None)
     extract(two_images, tmp_path / "db.db")
     assert GLOG_LINE.search(capfd.readouterr().err)
-    setup_logging(0, None)
 
 
 def test_version_is_the_package_version(capsys):
@@ -110,11 +126,7 @@ def test_progress_off_a_terminal_writes_counted_log_lines(caplog):
     from rdc.progress import progress
 
     with caplog.at_level(logging.DEBUG, logger="rdc.progress"):
-        logging.getLogger("rdc").propagate = True
-        try:
-            assert sum(progress(range(5), "frames test", unit="frame")) == 10
-        finally:
-            logging.getLogger("rdc").propagate = False
+        assert sum(progress(range(5), "frames test", unit="frame")) == 10
     assert any("frames test: 5/5 frame (100 %)" in r.getMessage() for r in caplog.records)
 
 
