@@ -7,7 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
-from rdc.errors import UserError
+from rdc.errors import UserError, os_error_line
 
 log = logging.getLogger("rdc")
 
@@ -62,8 +62,13 @@ def _cmd_run(args) -> int:
     from rdc.log import log_file_path
     from rdc.pipeline import Pipeline
     from rdc.preflight import preflight
+    from rdc.validate import check_config
 
     config = load_config(args.config)
+    if args.only and args.until:
+        raise UserError(f"--only {args.only} runs that step alone: --until {args.until} cannot go with it "
+                        "(--from STEP --until STEP runs a range)")
+    check_config(config)
     if not args.no_check:
         preflight(config, quiet=True)
     pipeline = Pipeline(config)
@@ -148,8 +153,10 @@ def _cmd_config(args) -> int:
         sys.stdout.write(defaults_yaml())
         return 0
     if args.check:
-        load_config(args.check)
-        print(f"{args.check}: valid")
+        from rdc.validate import check_config
+
+        check_config(load_config(args.check))
+        print(f"{args.check}: valid (paths, layout, CRS and the clouds' own CRS checked)")
         return 0
     raise UserError("rdc config: give --defaults or --check FILE")
 
@@ -398,11 +405,30 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.nullcontext() if args.verbose >= 2 else native_output_to(log_file):
             return args.func(args)
     except UserError as exc:
-        print(f"rdc: error: {exc}", file=sys.stderr)
+        print(f"rdc: error: {' '.join(str(exc).splitlines())}", file=sys.stderr)  # one line, whatever the message
         return 2
     except KeyboardInterrupt:
         print("rdc: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # a full disk, a read-only folder: the user's to fix, the trace in the log
+        print(f"rdc: error: {os_error_line(exc)}{_trace_note(exc)}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # a bug: one line here, the full trace in the log
+        print(f"rdc: error: unexpected {type(exc).__name__}: {_first_line(exc)}{_trace_note(exc)}; "
+              "this is a bug in rdc, please report it with that log", file=sys.stderr)
+        return 1
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else "(no message)"
+
+
+def _trace_note(exc: BaseException) -> str:
+    from rdc.log import write_crash_log
+
+    path = write_crash_log(exc)
+    return f" (full trace in {path})" if path else ""
 
 
 if __name__ == "__main__":

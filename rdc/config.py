@@ -7,6 +7,7 @@ defaults, validates every value and resolves paths relative to the config file.
 from __future__ import annotations
 
 import difflib
+import math
 import hashlib
 import json
 from dataclasses import dataclass
@@ -283,6 +284,9 @@ def _check_value(key_path: str, option: Option, value: Any) -> Any:
 
 
 def _merge(schema: dict, user: Any, prefix: str) -> dict:
+    numbers = value if isinstance(value, list) else [value]
+    if any(isinstance(v, float) and not math.isfinite(v) for v in numbers):
+        raise ConfigError(f"{key_path}: expected finite numbers, got {value!r}")
     if user is None:
         user = {}
     if not isinstance(user, dict):
@@ -343,6 +347,9 @@ def section_hash(config: dict, keys: tuple[str, ...]) -> str:
 
 
 def _yaml_scalar(value: Any) -> str:
+    from rdc.validate import first_error, path_problems
+
+    first_error(path_problems(values, existence=False))
     return yaml.safe_dump(value, default_flow_style=True, width=1000).strip().removesuffix("...").strip()
 
 

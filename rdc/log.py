@@ -149,3 +149,23 @@ def human(value, digits: int = 3) -> str:
     short = text.rstrip("0").rstrip(".") if "." in text else text
     return short if float(short) == number else text  # 2.0 -> "2", but 2.996 -> "3.00"
 
+
+def write_crash_log(exc: BaseException) -> Path | None:
+    """The full trace of an unexpected exception, appended to the command's log file (else to a new file in
+    the temporary folder): its path, or None when nothing could be written (a full disk)."""
+    import tempfile
+    import time
+    import traceback
+
+    text = f"{time.strftime('%Y-%m-%d %H:%M:%S')} CRASH {type(exc).__name__}: {exc}\n" + \
+        "".join(traceback.format_exception(exc))
+    spare = Path(tempfile.gettempdir()) / f"rdc-crash-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+    for path in ([_log_file] if _log_file else []) + [spare]:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "a") as handle:
+                handle.write(text)
+            return path
+        except OSError:
+            continue
+    return None

@@ -174,7 +174,6 @@ class Pipeline:
     def run_step(self, step: Step) -> dict:
         ws = self.workspace
         ws.root.mkdir(parents=True, exist_ok=True)
-        ws.forget(step.name)
         ws.clear_tmp(list(step.writes))
         inputs = self._input_digests(step)
         upstream = {s.name: (ws.read_manifest(s.name) or {}).get("run_id")
@@ -186,13 +185,15 @@ class Pipeline:
         marker = _running_marker(ws, step.name)
         marker.parent.mkdir(parents=True, exist_ok=True)
         marker.write_text(f"{os.getpid()} {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(started))}")
+        seed_random_generators()
         try:
             step.run(ctx)
         except BaseException:
-            ws.clear_tmp(list(step.writes))
+            ws.clear_tmp(list(step.writes))  # the previous outputs and manifest stay: a failed rerun changes nothing
             raise
         finally:
             marker.unlink(missing_ok=True)
+        ws.forget(step.name)  # from here the outputs change: not done until the new manifest is written
         ws.commit(list(step.writes))
         remove_path(ws.resume_path(step.name))
         manifest = {
@@ -228,6 +229,25 @@ def running_since(workspace: Workspace, step_name: str) -> str | None:
     except (OSError, ValueError):
         return None
     return since
+
+
+RANDOM_SEED = 0
+
+
+def seed_random_generators(seed: int = RANDOM_SEED) -> None:
+    """The same global random state at the start of every step, whether it runs alone or after others
+    in one process: a rerun gives the same result (steps seed their own generators as well)."""
+    import random
+    import sys
+
+    import numpy as np
+
+    random.seed(seed)
+    np.random.seed(seed)
+    if "pycolmap" in sys.modules:
+        sys.modules["pycolmap"].set_random_seed(seed)
+    if "open3d" in sys.modules:
+        sys.modules["open3d"].utility.random.seed(seed)
 
 
 def _jsonable(value):

@@ -32,7 +32,7 @@ img{max-width:min(100%,760px);border:1px solid #dde2ea;border-radius:4px} figure
 td.barcell{width:180px} .wide img{max-width:100%}
 .verdict{display:inline-block;padding:2px 10px;border-radius:12px;font-weight:600;color:#fff}
 .strong{background:#2e8b57} .weak{background:#d2691e} .unverified,.missing{background:#8a8f98}
-.note{color:#5a6576;font-style:italic} nav a{margin-right:12px;font-size:14px}
+.note{color:#5a6576;font-style:italic} .scroll{overflow-x:auto} .half{display:inline-block;width:49%;vertical-align:top} .half img{max-width:100%} code{font-size:13px;background:#f4f6f9;padding:0 3px} nav a{margin-right:12px;font-size:14px}
 """
 
 # Marks every image that decoded on the body, for a headless browser to check (tests/test_report_html.py).
@@ -213,8 +213,20 @@ def ground_truth_section(workspace: Path) -> str:
             + '<div class="grid">' + "".join(figures) + "</div>")
 
 
-def markdown_table(text: str) -> str:
-    """The pipe tables and paragraphs of an rdc eval summary.md as HTML (nothing else is needed)."""
+def _inline(text: str) -> str:
+    """**bold** and `code` of a markdown line, escaped."""
+    import re
+
+    text = _esc(text)
+    text = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
+    return re.sub(r"`(.+?)`", r"<code>\1</code>", text)
+
+
+def markdown_table(text: str, folder: Path | None = None) -> str:
+    """The headings, pipe tables, paragraphs and images of an rdc eval summary.md as HTML (what it
+    uses, nothing more); images are inlined from `folder`."""
+    import re
+
     out, table = [], []
     for line in text.splitlines() + [""]:
         if line.startswith("|"):
@@ -223,12 +235,17 @@ def markdown_table(text: str) -> str:
                 table.append(cells)
             continue
         if table:
-            out.append(_table(table[0], [[_esc(c) for c in row] for row in table[1:]], set(range(1, len(table[0])))))
+            out.append('<div class="scroll">' + _table(table[0], [[_inline(c) for c in row] for row in table[1:]],
+                                                       set(range(1, len(table[0])))) + "</div>")
             table = []
-        if line.startswith("#"):
-            out.append(f"<h3>{_esc(line.lstrip('#').strip())}</h3>")
-        elif line.strip() and not line.startswith("!["):
-            out.append(f"<p>{_esc(line)}</p>")
+        image = re.match(r"!\[(.*?)\]\((.+?)\)", line.strip())
+        if image and folder is not None:
+            out.append('<div class="half">' + _figure(data_uri(folder / image.group(2)), image.group(1) or image.group(2))
+                       + "</div>")
+        elif line.startswith("#"):
+            out.append(f"<h3>{_inline(line.lstrip('#').strip())}</h3>")
+        elif line.strip():
+            out.append(f"<p>{_inline(line)}</p>")
     return "".join(out)
 
 
@@ -239,7 +256,7 @@ def eval_section(workspace: Path, eval_dirs: list[Path]) -> str:
         parts.append(f"<p>eval_subset: {_esc(human({k: v for k, v in subset.items() if not isinstance(v, (dict, list))}))}</p>")
     summary = next((d / "summary.md" for d in eval_dirs if (d / "summary.md").is_file()), None)
     if summary is not None:
-        parts.append(f"<p>{_esc(summary)}</p>" + markdown_table(summary.read_text()))
+        parts.append(f"<p>{_esc(summary)}</p>" + markdown_table(summary.read_text(), summary.parent))
     if not parts:
         return ""
     return '<h2 id="eval">Evaluation</h2>' + "".join(parts)

@@ -127,3 +127,52 @@ class Workspace:
                 continue
             remove_path(final)
             os.replace(tmp, final)
+
+
+class StagedFolder:
+    """Entries of a folder the user keeps (the dataset's sequences) built aside and swapped in only when
+    all are complete: `with StagedFolder(output) as stage:` write into `stage`; on success each entry
+    replaces its namesake in `output` (others stay), on any failure `output` is left as it was.
+
+    The stage is a hidden folder inside `output`, so that the swap is a rename on one file system."""
+
+    STAGE, PREVIOUS = ".rdc-staging", ".rdc-previous"
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.stage = self.folder / self.STAGE
+        self.previous = self.folder / self.PREVIOUS
+
+    def __enter__(self) -> Path:
+        self._restore_interrupted_swap()
+        remove_path(self.stage)
+        self.stage.mkdir(parents=True)
+        return self.stage
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None:
+            remove_path(self.stage)
+            return False
+        self._swap()
+        return False
+
+    def _swap(self) -> None:
+        remove_path(self.previous)
+        self.previous.mkdir()
+        entries = sorted(self.stage.iterdir())
+        for entry in entries:  # renames only: no space needed, nothing half-written
+            if (self.folder / entry.name).exists() or (self.folder / entry.name).is_symlink():
+                os.replace(self.folder / entry.name, self.previous / entry.name)
+        for entry in entries:
+            os.replace(entry, self.folder / entry.name)
+        remove_path(self.previous)
+        remove_path(self.stage)
+
+    def _restore_interrupted_swap(self) -> None:
+        """A swap killed between its renames left old entries aside: put back those not replaced."""
+        if not self.previous.is_dir():
+            return
+        for entry in sorted(self.previous.iterdir()):
+            if not (self.folder / entry.name).exists():
+                os.replace(entry, self.folder / entry.name)
+        remove_path(self.previous)

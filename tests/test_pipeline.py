@@ -125,12 +125,13 @@ def test_resume_after_a_step_killed_midway(root):
     assert (ws / "report.txt").read_text() == "value=6\n"
 
 
-def test_failing_step_leaves_no_manifest_and_no_temporary_output(root):
+def test_failing_step_keeps_its_previous_manifest_and_leaves_no_temporary_output(root):
     pipeline = Pipeline(toy_config(root), TOY_STEPS)
     pipeline.run()
+    manifest = (root / "ws" / ".rdc" / "double.json").read_text()
     (root / "ws" / "count.txt").write_text("not a number")
     with pytest.raises(ValueError):
         pipeline.run()
-    assert not (root / "ws" / ".rdc" / "double.json").exists()
+    assert (root / "ws" / ".rdc" / "double.json").read_text() == manifest
     assert not (root / "ws" / ".tmp-double").exists()
-    assert _states(pipeline)["double"][0] == "pending"
+    assert _states(pipeline)["double"][0] == "stale"  # the previous done state stays until a rerun commits

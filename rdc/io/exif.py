@@ -7,6 +7,8 @@ from pathlib import Path
 
 from PIL import Image
 
+from rdc.errors import UserError
+
 GPS_IFD = 0x8825
 EXIF_IFD = 0x8769
 DATETIME_ORIGINAL = 0x9003
@@ -39,6 +41,20 @@ def read_exif(path: Path) -> dict:
         except ValueError:
             pass
     return out
+
+
+def decoded_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image that decodes completely, else a UserError naming the file (a
+    truncated JPEG opens and has a size: only decoding all of it shows that its end is missing)."""
+    try:
+        with Image.open(path) as image:
+            size = image.size
+            if image.format == "JPEG":
+                image.draft("RGB", (max(1, size[0] // 8), max(1, size[1] // 8)))  # DCT scaling: 1/8 of the work
+            image.load()
+    except (OSError, SyntaxError, ValueError) as exc:  # Pillow raises these for damaged files
+        raise UserError(f"{path}: not a complete image ({exc}); copy it again or remove it") from None
+    return size
 
 
 def gps_exif(latitude: float, longitude: float, altitude: float) -> Image.Exif:

@@ -53,22 +53,107 @@ def local_positions(table: pd.DataFrame, crs: str, centroid: np.ndarray, source:
     return local
 
 
+NUMERIC_COLUMNS = ("frame", "time_us") + POSITION_PROJECTED + POSITION_WGS84 + ATTITUDE
+REQUIRED_VALUES = ("frame", "time_us")  # a cell of these may not be empty
+BOOLEAN_COLUMNS = ("location_valid", "indoor")
+BOOLEAN_WORDS = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False,
+                 "1.0": True, "0.0": False}
+DEGREE_RANGES = {"latitude": 90.0, "longitude": 180.0}
+
+
+def _line(index) -> int:
+    return int(index) + 2  # the file's line: the header is line 1
+
+
+def _numeric_column(path: Path, table: pd.DataFrame, column: str) -> pd.Series:
+    raw = table[column]
+    values = pd.to_numeric(raw, errors="coerce")
+    empty = raw.isna() | (raw.astype(str).str.strip() == "")
+    bad = values.isna() & ~empty
+    if bad.any():
+        index = bad.idxmax()
+        raise UserError(f"{path}: line {_line(index)}: column '{column}': {raw[index]!r} is not a number")
+    if column in REQUIRED_VALUES and empty.any():
+        raise UserError(f"{path}: line {_line(empty.idxmax())}: column '{column}' is empty")
+    finite = np.isfinite(values) | values.isna()
+    if not finite.all():
+        index = (~finite).idxmax()
+        raise UserError(f"{path}: line {_line(index)}: column '{column}': {raw[index]!r} is not a finite number")
+    return values.astype(float)
+
+
+def _boolean_column(path: Path, table: pd.DataFrame, column: str) -> pd.Series:
+    words = table[column].astype(str).str.strip().str.lower()
+    bad = ~words.isin(list(BOOLEAN_WORDS))
+    if bad.any():
+        index = bad.idxmax()
+        raise UserError(f"{path}: line {_line(index)}: column '{column}': {table[column][index]!r} is not "
+                        "true or false")
+    return words.map(BOOLEAN_WORDS).astype(bool)
+
+
+def _check_degrees(path: Path, table: pd.DataFrame) -> None:
+    for column, limit in DEGREE_RANGES.items():
+        if column not in table:
+            continue
+        outside = table[column].abs() > limit
+        if outside.any():
+            index = outside.idxmax()
+            value = table[column][index]
+            hint = (" (integers scaled by 1e7, as some flight logs write them? divide by 1e7)"
+                    if abs(value) / 1e7 <= limit else "")
+            raise UserError(f"{path}: line {_line(index)}: {column} {value:g} is outside [-{limit:g}, {limit:g}]: "
+                            f"decimal degrees expected{hint}")
+
+
+def _check_frames_and_times(path: Path, table: pd.DataFrame) -> None:
+    """Frame numbers unique; times strictly increasing with the frame (the table is in frame order)."""
+    if "frame" in table:
+        duplicated = table["frame"].duplicated()
+        if duplicated.any():
+            index = duplicated.idxmax()
+            raise UserError(f"{path}: line {_line(index)}: frame {table['frame'][index]:g} appears twice")
+    if "time_us" in table and len(table) > 1:
+        times = table["time_us"].to_numpy(float)
+        back = np.flatnonzero(np.diff(times) <= 0)
+        if len(back):
+            index = table.index[back[0] + 1]
+            raise UserError(f"{path}: line {_line(index)}: time_us {times[back[0] + 1]:.0f} is not after the "
+                            f"previous frame's {times[back[0]]:.0f}: times must increase with the frame")
+
+
+def read_user_csv(path: Path) -> pd.DataFrame:
+    """A user's metadata CSV with every known column checked (a UserError names the file, the line
+    and the column), sorted by frame; the index keeps each row's position in the file."""
+    try:
+        table = pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not a readable CSV ({' '.join(str(exc).split())})") from None
+    table.columns = [str(c).strip() for c in table.columns]
+    for column in NUMERIC_COLUMNS:
+        if column in table:
+            table[column] = _numeric_column(path, table, column)
+    for column in BOOLEAN_COLUMNS:
+        if column in table:
+            table[column] = _boolean_column(path, table, column)
+    _check_degrees(path, table)
+    if "frame" in table:
+        table = table.sort_values("frame", kind="stable")
+    _check_frames_and_times(path, table)
+    return table
+
+
 def read_user_metadata(path: Path, n_frames: int, fps: float, crs: str, centroid: np.ndarray) -> pd.DataFrame:
     """Parse `<stem>_metadata.csv`; returns time_us, x, y, z, qw..qz, location_valid, indoor per frame."""
-    try:
-        table = pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: not a readable CSV ({exc})") from None
-    table.columns = [str(c).strip() for c in table.columns]
+    table = read_user_csv(path)
     if "time_us" not in table and "frame" not in table:
         raise UserError(f"{path}: missing column 'time_us' (or at least 'frame')")
     if len(table) != n_frames:
         raise UserError(f"{path}: {len(table)} rows but the video has {n_frames} frames; "
                         "give exactly one row per frame")
-    if "frame" in table:
-        table = table.sort_values("frame").reset_index(drop=True)
+    table = table.reset_index(drop=True)
     out = pd.DataFrame(index=range(n_frames))
-    out["time_us"] = (table["time_us"].to_numpy(np.int64) if "time_us" in table
+    out["time_us"] = (np.round(table["time_us"].to_numpy(float)).astype(np.int64) if "time_us" in table
                       else np.round(np.arange(n_frames) * 1e6 / fps).astype(np.int64))
     has_xyz = _check_group(path, table.columns, POSITION_PROJECTED)
     has_gps = _check_group(path, table.columns, POSITION_WGS84)
@@ -76,19 +161,21 @@ def read_user_metadata(path: Path, n_frames: int, fps: float, crs: str, centroid
         out[["x", "y", "z"]] = local_positions(table, crs, centroid, str(path))
         valid = np.isfinite(out[["x", "y", "z"]].to_numpy()).all(axis=1)
         if "location_valid" in table:
-            valid &= table["location_valid"].astype(bool).to_numpy()
+            valid &= table["location_valid"].to_numpy(bool)
         out["location_valid"] = valid
     else:
         out[["x", "y", "z"]] = np.nan
         out["location_valid"] = False
     if _check_group(path, table.columns, ATTITUDE):
         quat = table[list(ATTITUDE)].to_numpy(float)
-        out[list(ATTITUDE)] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+        norm = np.linalg.norm(quat, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[list(ATTITUDE)] = np.where(norm > 0, quat / norm, np.nan)
     else:
         out[list(ATTITUDE)] = np.nan
-    out["indoor"] = table["indoor"].astype(bool).to_numpy() if "indoor" in table else False
+    out["indoor"] = table["indoor"].to_numpy(bool) if "indoor" in table else False
     for column in ("camera_model", "camera_params"):
-        out[column] = table[column].astype(str).to_numpy() if column in table else ""
+        out[column] = table[column].fillna("").astype(str).to_numpy() if column in table else ""
     return out
 
 

@@ -13,6 +13,7 @@ registration's verdict overall and per sequence (rdc.io.dataset_yaml).
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import shutil
@@ -23,6 +24,7 @@ import numpy as np
 import pandas as pd
 import pycolmap
 
+from rdc.errors import UserError, os_error_line
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.sim3 import Sim3
 from rdc.io.cameras import write_camera_yaml
@@ -36,7 +38,7 @@ from rdc.io.visualize import depth_range, grid_frame, min_pool_depth, read_rgb, 
 from rdc.progress import progress
 from rdc.step import Context, Step
 from rdc.units import read_metric_reference
-from rdc.workspace import remove_path
+from rdc.workspace import StagedFolder
 
 log = logging.getLogger("rdc.export")
 
@@ -67,6 +69,25 @@ def kitti_png(depth_m: np.ndarray) -> np.ndarray:
     return np.where(valid, np.clip(np.round(depth_m * 256), 1, 65535), 0).astype(np.uint16)
 
 
+def imwrite(path: Path, image: np.ndarray, params=()) -> None:
+    """cv2.imwrite that raises: it returns False on a full disk, which would leave a frame missing."""
+    if not cv2.imwrite(str(path), image, list(params)):
+        raise OSError(errno.EIO, "the image could not be written (disk full?)", str(path))
+
+
+def save_npy(path: Path, array: np.ndarray) -> None:
+    """np.save, its OSError naming the file (numpy's does not)."""
+    try:
+        np.save(path, array)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+
+
+def kitti_png_path(target: Path, name: str, image_suffix: str) -> Path:
+    """`<frame>.png`, or `kitti_depth/<frame>.png` where the frame's own image is a PNG already."""
+    return target / ("kitti_depth" if image_suffix == ".png" else "") / f"{name}.png"
+
+
 def export_sequence(target: Path, names: list[str], images: list[Path], poses: list, camera: CameraModel,
                     depth_dir: Path, table: pd.DataFrame | None, status: np.ndarray | None, section: dict,
                     fps: float) -> int:
@@ -91,14 +112,15 @@ def export_sequence(target: Path, names: list[str], images: list[Path], poses: l
                 rgb = read_rgb(image) if video else None
             else:
                 rgb = cv2.resize(read_rgb(image), (out_camera.width, out_camera.height), interpolation=cv2.INTER_AREA)
-                cv2.imwrite(str(target / f"{name}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                            [cv2.IMWRITE_JPEG_QUALITY, 95])
+                imwrite(target / f"{name}.jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
                 depth = min_pool_depth(depth, out_camera.width, out_camera.height)
                 if video:
                     occlusion = min_pool_depth(occlusion, out_camera.width, out_camera.height, invalid=0.0)
-            np.save(target / f"{name}.npy", depth)
+            save_npy(target / f"{name}.npy", depth)
             if section["kitti_png"]:
-                cv2.imwrite(str(target / f"{name}.png"), kitti_png(depth))
+                png = kitti_png_path(target, name, image.suffix.lower() if out_camera is camera else ".jpg")
+                png.parent.mkdir(exist_ok=True)
+                imwrite(png, kitti_png(depth))
             if video:
                 frame = grid_frame(rgb, depth, occlusion, near, far, frame_status == "interpolated", f"{target.name}/{name}")
                 video.write_rgb(frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2])
@@ -113,13 +135,9 @@ def export_sequence(target: Path, names: list[str], images: list[Path], poses: l
     return len(rendered)
 
 
-def run(ctx: Context) -> None:
-    lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
-    out = ctx.output("export", directory=True)
-    output = Path(ctx.config["output"])
-    output.mkdir(parents=True, exist_ok=True)
-    ws = ctx.workspace.root
-    exported = {}
+def video_sequences(ctx: Context, lidar_from_model: Sim3) -> list[dict]:
+    """export_sequence's arguments for every localized video."""
+    ws, sequences = ctx.workspace.root, []
     for video_dir in sorted(p for p in ctx.read("trajectories").iterdir() if (p / "model").is_dir()):
         video = video_dir.name
         table = read_table(ctx.read("videos") / video / "metadata.csv").sort_values("frame")
@@ -129,31 +147,79 @@ def run(ctx: Context) -> None:
         raw = model_poses(reconstruction)
         poses = [lidar_from_model.transform_cam_from_world(raw[image]) if image in raw else None
                  for image in table.image]
-        target = output / video
-        remove_path(target)
-        exported[video] = export_sequence(target, table.name.tolist(), [ws / i for i in table.image], poses,
-                                          camera, ctx.read("depth") / video, table, frames.status.to_numpy(),
-                                          ctx.section, video_fps(table))
-        if ctx.section.get("undistort"):  # <sequence>_pinhole/ beside it (rdc.io.undistort)
-            undistort_sequence(target)
+        sequences.append(dict(name=video, names=table.name.tolist(), images=[ws / i for i in table.image],
+                              poses=poses, camera=camera, depth_dir=ctx.read("depth") / video, table=table,
+                              status=frames.status.to_numpy(), fps=video_fps(table)))
+    return sequences
+
+
+def photo_sequences(ctx: Context, model: pycolmap.Reconstruction, lidar_from_model: Sim3) -> list[dict]:
+    """export_sequence's arguments for every photo group of the model."""
+    ws, all_poses = ctx.workspace.root, model_poses(model)
+    return [dict(name=group, names=[Path(n).stem for n in names], images=[ws / n for n in names],
+                 poses=[lidar_from_model.transform_cam_from_world(all_poses[n]) for n in names],
+                 camera=CameraModel.from_pycolmap(model.find_image_with_name(names[0]).camera),
+                 depth_dir=ctx.read("depth") / group, table=None, status=None, fps=PHOTO_VIDEO_FPS)
+            for group, names in photo_groups(model).items()]
+
+
+def estimated_bytes(sequence: dict, section: dict) -> int:
+    """About what export_sequence writes for a sequence: images, depth maps, KITTI PNGs, the video."""
+    camera = sequence["camera"]
+    width = section["output_width"] or camera.width
+    pixels = width * round(camera.height * width / camera.width)
+    rendered = [i for n, i in zip(sequence["names"], sequence["images"]) if (sequence["depth_dir"] / f"{n}.npy").is_file()]
+    images = sum(i.stat().st_size for i in rendered if i.exists())
+    per_frame = pixels * (4 + (2 if section["kitti_png"] else 0) + (0.2 if section["video"] else 0))
+    return int(images + len(rendered) * per_frame) + 1_000_000
+
+
+def check_free_space(output: Path, needed: int) -> None:
+    free = shutil.disk_usage(output).free
+    if needed > free:
+        raise UserError(f"export: the dataset needs about {_mb(needed)} in {output} and {_mb(free)} are free; "
+                        "nothing was written (the previous dataset is intact): free some space or set output "
+                        "to another disk")
+
+
+def _mb(size: float) -> str:
+    return f"{size / 1e6:.0f} MB" if size < 1e10 else f"{size / 1e9:.1f} GB"
+
+
+def run(ctx: Context) -> None:
+    lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
+    out = ctx.output("export", directory=True)
+    output = Path(ctx.config["output"])
+    output.mkdir(parents=True, exist_ok=True)
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
-    all_poses = model_poses(model)
-    for group, names in photo_groups(model).items():
-        camera = CameraModel.from_pycolmap(model.find_image_with_name(names[0]).camera)
-        target = output / group
-        remove_path(target)
-        exported[group] = export_sequence(
-            target, [Path(n).stem for n in names], [ws / n for n in names],
-            [lidar_from_model.transform_cam_from_world(all_poses[n]) for n in names], camera,
-            ctx.read("depth") / group, None, None, ctx.section, PHOTO_VIDEO_FPS)
-        if ctx.section.get("undistort"):
-            undistort_sequence(target)
+    sequences = video_sequences(ctx, lidar_from_model) + photo_sequences(ctx, model, lidar_from_model)
+    names = [s["name"] for s in sequences]
+    clash = next((n for n in names if names.count(n) > 1), None)
+    if clash:
+        raise UserError(f"export: a video and a photo group are both named {clash!r}: rename one (Videos/ or "
+                        "Pictures/) so that neither replaces the other")
+    needed = sum(estimated_bytes(s, ctx.section) for s in sequences)
+    check_free_space(output, needed)
+    exported = {}
+    try:
+        with StagedFolder(output) as stage:
+            for sequence in sequences:
+                exported[sequence["name"]] = export_sequence(
+                    stage / sequence["name"], sequence["names"], sequence["images"], sequence["poses"],
+                    sequence["camera"], sequence["depth_dir"], sequence["table"], sequence["status"],
+                    ctx.section, sequence["fps"])
+                if ctx.section.get("undistort"):  # <sequence>_pinhole/ beside it (rdc.io.undistort)
+                    undistort_sequence(stage / sequence["name"])
+            groups = photo_groups(model)
+            kinds = {name: ("photos" if name in groups else "video", count) for name, count in exported.items()}
+            description = describe_dataset(ctx, kinds, lidar_from_model)
+            for folder in (stage, out):
+                write_dataset_yaml(folder / DATASET_YAML, description)
+    except OSError as exc:
+        raise UserError(f"export: {os_error_line(exc)}; the dataset needs about {_mb(needed)}, "
+                        f"{_mb(shutil.disk_usage(output).free)} free now; nothing was replaced: the previous "
+                        f"dataset in {output} is intact") from None
     (out / "exported.txt").write_text("".join(f"{name} {count}\n" for name, count in exported.items()))
-    groups = photo_groups(model)
-    kinds = {name: ("photos" if name in groups else "video", count) for name, count in exported.items()}
-    description = describe_dataset(ctx, kinds, lidar_from_model)
-    for folder in (output, out):
-        write_dataset_yaml(folder / DATASET_YAML, description)
     ctx.report.update(sequences=exported, units=description["units"], verdict=description["registration"]["verdict"])
     log.info(f"exported to {output} (units: {description['units']}): "
              + ", ".join(f"{k} ({v} frames)" for k, v in exported.items()))

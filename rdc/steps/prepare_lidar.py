@@ -15,7 +15,8 @@ import numpy as np
 from rdc.errors import UserError
 from rdc.geometry.cloud_ops import median_spacing, multiscale_icp, outlier_mask, voxel_subsample_index
 from rdc.io.meshlab import write_mlp
-from rdc.io.pointcloud import CLOUD_SUFFIXES, PointCloud, find_clouds, read_point_cloud, write_cloud_ply
+from rdc.io.pointcloud import (CLOUD_SUFFIXES, PointCloud, find_clouds, read_point_cloud, suspected_unit,
+                               write_cloud_ply)
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.prepare_lidar")
@@ -41,15 +42,23 @@ def _warn_on_units(name: str, cloud: PointCloud) -> None:
                     "cloud to a metric CRS first (e.g. with PDAL or CloudCompare)")
 
 
+def check_units(path, cloud: PointCloud) -> None:
+    """A UserError when the cloud's own spacing and extent say millimetres (rdc works in metres)."""
+    suspect = suspected_unit(cloud.xyz)
+    if suspect:
+        raise UserError(f"{path}: {suspect}; rdc needs metres: scale the cloud (x 0.001 for millimetres) "
+                        "and export it again")
+
+
 def gps_centroid(ctx: Context) -> np.ndarray:
     """No scan: the local frame is centred on the median GPS position of the photos and videos
     (zero when none has a position); computed once, so videos added later keep the same frame."""
     import pandas as pd
 
     from rdc.io.exif import read_exif
-    from rdc.io.metadata import local_positions
+    from rdc.io.metadata import local_positions, read_user_csv
 
-    tables = [pd.read_csv(csv) for csv in sorted(ctx.input("Videos").glob("*_metadata.csv"))]
+    tables = [read_user_csv(csv) for csv in sorted(ctx.input("Videos").glob("*_metadata.csv"))]
     photos = [p for p in sorted(ctx.input("Pictures").glob("*/*")) if p.suffix.lower() in (".jpg", ".jpeg", ".tif", ".tiff")]
     rows = [read_exif(p) for p in photos]
     tables.append(pd.DataFrame([{k: r.get(k, np.nan) for k in ("latitude", "longitude", "altitude")} for r in rows]))
@@ -81,6 +90,7 @@ def run(ctx: Context) -> None:
     for path in ctx.progress(paths, "reading", unit="file"):
         cloud = read_point_cloud(path)
         _warn_on_units(path.name, cloud)
+        check_units(path, cloud)
         clouds.append(cloud)
     centroid = compute_centroid(clouds)
     np.savetxt(ctx.output("centroid.txt"), centroid[None], fmt="%.6f",

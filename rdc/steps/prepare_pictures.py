@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -16,28 +17,32 @@ import pandas as pd
 
 from rdc.errors import UserError
 from rdc.io.cameras import known_camera_columns
-from rdc.io.exif import read_exif
+from rdc.io.exif import decoded_size, read_exif
+from rdc.io.layout import RAW_SUFFIXES, check_unique_sequences, find_groups, group_source
 from rdc.io.metadata import local_positions, write_table
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.prepare_pictures")
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
-RAW_SUFFIXES = (".dng", ".cr2", ".cr3", ".nef", ".arw", ".orf", ".rw2", ".raf")
 
-
-def find_groups(folder: Path) -> dict[str, list[Path]]:
-    """{group: images}: each sub-folder is a camera; loose images form the group 'pictures'."""
-    groups: dict[str, list[Path]] = {}
-    if not folder.is_dir():
-        return groups
-    for path in sorted(folder.rglob("*")):
-        if not path.is_file() or path.suffix.lower() not in IMAGE_SUFFIXES + RAW_SUFFIXES:
+def usable_photos(group: str, images: list[Path]) -> list[Path]:
+    """The group's photos that decode, of the group's size: a truncated photo is an error naming it; a
+    photo of another size is left out with a warning (a group is one camera, COLMAP would drop it)."""
+    sizes = {path: decoded_size(path) for path in images if path.suffix.lower() not in RAW_SUFFIXES}
+    if not sizes:
+        return images
+    counts = Counter(sizes.values())
+    group_size = max(counts, key=lambda size: (counts[size], -list(sizes.values()).index(size)))
+    kept = []
+    for path in images:
+        size = sizes.get(path, group_size)
+        if size != group_size:
+            log.warning(f"{path}: {size[0]}x{size[1]} while the other photos of Pictures/{group} are "
+                        f"{group_size[0]}x{group_size[1]}: left out (a group is one camera; put photos of "
+                        "another camera or size in a folder of their own)")
             continue
-        rel = path.relative_to(folder)
-        group = rel.parts[0] if len(rel.parts) > 1 else "pictures"
-        groups.setdefault(group, []).append(path)
-    return groups
+        kept.append(path)
+    return kept
 
 
 def _link_or_copy(source: Path, target: Path) -> None:
@@ -97,14 +102,14 @@ def group_table(group: str, images: list[Path], out_dir: Path, crs: str,
 
 
 def run(ctx: Context) -> None:
-    groups = find_groups(ctx.input("Pictures"))
+    check_unique_sequences(ctx.input())
+    groups = {group: usable_photos(group, images) for group, images in find_groups(ctx.input("Pictures")).items()}
     centroid = np.loadtxt(ctx.read("centroid.txt"), ndmin=1)
     out = ctx.output("pictures", directory=True)
     for group, images in groups.items():
         group_dir = out / group
         group_dir.mkdir()
-        folder = ctx.input("Pictures") / group
-        camera_yaml = (folder if folder.is_dir() else ctx.input("Pictures")) / "camera.yaml"
+        camera_yaml = group_source(ctx.input("Pictures"), group) / "camera.yaml"
         table = group_table(group, images, group_dir, ctx.config["crs"], centroid, camera_yaml)
         write_table(group_dir / "metadata.csv", table)
         ctx.report[group] = {"photos": len(table), "located": int(table.location_valid.sum())}

@@ -14,28 +14,14 @@ import numpy as np
 import pandas as pd
 
 from rdc.config import section_hash
-from rdc.errors import UserError
 from rdc.io.cameras import known_camera_columns
 from rdc.io.metadata import read_user_metadata, write_table
+from rdc.io.layout import check_unique_sequences, find_videos
 from rdc.io.video import VIDEO_SUFFIXES, extract_frames, frame_name, probe
 from rdc.step import Context, Step, unit_key
 from rdc.workspace import digest
 
 log = logging.getLogger("rdc.prepare_videos")
-
-
-def find_videos(folder: Path) -> list[tuple[Path, bool]]:
-    """(video, no_groundtruth) for Videos/*.mp4... and Videos/no_groundtruth/*."""
-    found = []
-    for sub, no_gt in ((folder, False), (folder / "no_groundtruth", True)):
-        if sub.is_dir():
-            found += [(p, no_gt) for p in sorted(sub.iterdir())
-                      if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES]
-    stems = [p.stem for p, _ in found]
-    duplicates = sorted({s for s in stems if stems.count(s) > 1})
-    if duplicates:
-        raise UserError(f"{folder}: several videos named {duplicates[0]!r}; video names must be unique")
-    return found
 
 
 def lowfps_indices(n_frames: int, fps: float, lowfps: float) -> np.ndarray:
@@ -73,6 +59,7 @@ def metadata_table(video: Path, info: dict, no_gt: bool, section: dict, crs: str
 
 def run(ctx: Context) -> None:
     section = ctx.section
+    check_unique_sequences(ctx.input())
     videos = find_videos(ctx.input("Videos"))
     if not ctx.input("Videos").is_dir():
         log.info("no Videos/ folder: photos only")
