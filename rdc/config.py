@@ -273,6 +273,9 @@ def _check_value(key_path: str, option: Option, value: Any) -> Any:
     ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
     if not ok:
         raise ConfigError(f"{key_path}: expected {_type_name(option.type)}, got {value!r}")
+    numbers = value if isinstance(value, list) else [value]
+    if any(isinstance(v, float) and not math.isfinite(v) for v in numbers):
+        raise ConfigError(f"{key_path}: expected finite numbers, got {value!r}")
     if option.choices is not None and value not in option.choices:
         choices = ", ".join(repr(c) for c in option.choices)
         raise ConfigError(f"{key_path}: expected one of {choices}, got {value!r}")
@@ -284,9 +287,6 @@ def _check_value(key_path: str, option: Option, value: Any) -> Any:
 
 
 def _merge(schema: dict, user: Any, prefix: str) -> dict:
-    numbers = value if isinstance(value, list) else [value]
-    if any(isinstance(v, float) and not math.isfinite(v) for v in numbers):
-        raise ConfigError(f"{key_path}: expected finite numbers, got {value!r}")
     if user is None:
         user = {}
     if not isinstance(user, dict):
@@ -336,6 +336,9 @@ def load_config(path: str | Path) -> dict:
     if values["input"] is None:
         raise ConfigError("input: required, the folder holding Lidar/, Pictures/ and Videos/")
     values["_config_path"] = str(path.resolve())
+    from rdc.validate import first_error, path_problems
+
+    first_error(path_problems(values, existence=False))
     return values
 
 
@@ -347,9 +350,6 @@ def section_hash(config: dict, keys: tuple[str, ...]) -> str:
 
 
 def _yaml_scalar(value: Any) -> str:
-    from rdc.validate import first_error, path_problems
-
-    first_error(path_problems(values, existence=False))
     return yaml.safe_dump(value, default_flow_style=True, width=1000).strip().removesuffix("...").strip()
 
 

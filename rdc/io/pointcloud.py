@@ -161,6 +161,27 @@ def read_point_cloud(path: str | Path) -> PointCloud:
     return cloud
 
 
+# A scan in metres has points millimetres to a metre apart (airborne lidar: ~0.5 m) over at most
+# kilometres; the same scan in millimetres has them 1000 times farther apart over 1000 times more.
+MILLIMETRE_SPACING = 5.0
+MILLIMETRE_EXTENT = 5_000.0
+
+
+def suspected_unit(xyz: np.ndarray) -> str | None:
+    """Why the coordinates look like millimetres, or None: an extent and a spacing both far too large
+    for metres. Most points alone in their cell of MILLIMETRE_SPACING units means a spacing above it
+    (cheaper than nearest neighbours on a large cloud)."""
+    extent = float(np.max(np.ptp(xyz, axis=0))) if len(xyz) else 0.0
+    if extent < MILLIMETRE_EXTENT or len(xyz) < 10:
+        return None
+    cells = np.floor((xyz - xyz.min(axis=0)) / MILLIMETRE_SPACING).astype(np.int64)
+    alone = len(np.unique(cells, axis=0)) / len(xyz)
+    if alone < 0.5:
+        return None
+    return (f"the coordinates look like millimetres ({extent:.4g} units across, {alone:.0%} of the points "
+            f"alone in cells of {MILLIMETRE_SPACING:g} units)")
+
+
 def write_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None,
               intensity: np.ndarray | None = None, double: bool = False, **scalars: np.ndarray) -> None:
     """Binary PLY; float32 coordinates unless `double` (use it for un-shifted geo coordinates)."""
@@ -198,24 +219,3 @@ def ground_truth_cloud_dir(lidar_dir: Path, registration_dir: Path) -> Path:
     """Where the ground-truth cloud (cloud.ply + summary.json) is: the scan's, or in no-lidar mode
     the reconstruction's points that register_lidar wrote."""
     return registration_dir if (Path(registration_dir) / "cloud.ply").is_file() else lidar_dir
-# A scan in metres has points millimetres to a metre apart (airborne lidar: ~0.5 m) over at most
-# kilometres; the same scan in millimetres has them 1000 times farther apart over 1000 times more.
-MILLIMETRE_SPACING = 5.0
-MILLIMETRE_EXTENT = 5_000.0
-
-
-def suspected_unit(xyz: np.ndarray) -> str | None:
-    """Why the coordinates look like millimetres, or None: an extent and a spacing both far too large
-    for metres. Most points alone in their cell of MILLIMETRE_SPACING units means a spacing above it
-    (cheaper than nearest neighbours on a large cloud)."""
-    extent = float(np.max(np.ptp(xyz, axis=0))) if len(xyz) else 0.0
-    if extent < MILLIMETRE_EXTENT or len(xyz) < 10:
-        return None
-    cells = np.floor((xyz - xyz.min(axis=0)) / MILLIMETRE_SPACING).astype(np.int64)
-    alone = len(np.unique(cells, axis=0)) / len(xyz)
-    if alone < 0.5:
-        return None
-    return (f"the coordinates look like millimetres ({extent:.4g} units across, {alone:.0%} of the points "
-            f"alone in cells of {MILLIMETRE_SPACING:g} units)")
-
-
