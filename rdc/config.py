@@ -58,6 +58,10 @@ SCHEMA: dict[str, Any] = {
         "align_scans": _opt(False, bool, "align every scan to the first by multi-scale ICP before merging"),
         "align_max_distance_m": _opt(0.5, float, "coarsest ICP correspondence distance of scan alignment",
                                      min=1e-4),
+        "sensor_positions": _opt({}, dict, "where the scanner was, per cloud file name: [x, y, z] (a tripod "
+                                 "station, the cloud's CRS) or a trajectory file (time x y z; the points' "
+                                 "gps_time places them on it); read from the file itself for E57 poses, PCD "
+                                 "VIEWPOINT, PLY sensor_x/y/z, and from <stem>_trajectory.csv beside the cloud"),
     },
     "prepare_videos": {
         "lowfps": _opt(1.0, float, "frames per second of the low-fps frame list used for mapping",
@@ -186,6 +190,8 @@ SCHEMA: dict[str, Any] = {
                                   "cloud points", choices=("auto", "on", "off")),
         "camera_visibility_images": _opt(200, int, "images giving direct visibility at most (spread over the "
                                          "model; bounds time and memory)", min=1),
+        "scanner_rays": _opt(True, bool, "use the scanner's lines of sight (sensor positions from "
+                             "prepare_lidar) as visibility, besides the cameras'"),
         "add_reconstruction_points": _opt(True, bool, "mesh the reconstruction's reliable points with the "
                                           "cloud, so that surfaces the scan missed still occlude (delaunay: "
                                           "only those farther than 2 resolutions from the cloud)"),
@@ -222,6 +228,11 @@ SCHEMA: dict[str, Any] = {
                                  "and behind visible foreground points (0: no mask)", min=0),
         "boundary_relative_depth": _opt(0.02, float, "a jump: depth range over the neighbourhood above "
                                         "this fraction of the depth", min=0.0),
+        "density": _opt("sparse", str, "sparse: the visible scan points' own depth (exact); dense: also the "
+                        "occlusion surface's depth where scan points support it (measured/<frame>.png marks "
+                        "the scan points' pixels)", choices=("sparse", "dense")),
+        "dense_support": _opt(2.0, float, "dense: a surface pixel needs a visible scan point within this many "
+                              "local point spacings (3-D) of its surface point", min=0.1),
     },
     "export": {
         "kitti_png": _opt(False, bool, "also write KITTI depth PNGs (uint16, depth * 256, 0 invalid)"),

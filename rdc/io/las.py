@@ -9,8 +9,9 @@ import numpy as np
 
 
 def write_las(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None, scale_m: float = 0.001,
-              crs_epsg: int | None = None) -> None:
-    """Write float64 coordinates (any magnitude) with `scale_m` quantization; rgb in [0, 1]."""
+              crs_epsg: int | None = None, gps_time: np.ndarray | None = None) -> None:
+    """Write float64 coordinates (any magnitude) with `scale_m` quantization; rgb in [0, 1]; each
+    point's `gps_time` (s) when given."""
     xyz = np.asarray(xyz, np.float64)
     header = laspy.LasHeader(point_format=3 if rgb is not None else 1, version="1.2")
     header.offsets = np.floor(xyz.min(axis=0))
@@ -25,4 +26,6 @@ def write_las(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None, scale_
         rgb16 = (np.clip(rgb, 0, 1) * 65535).astype(np.uint16)
         las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
         las.intensity = rgb16.mean(axis=1).astype(np.uint16)
+    if gps_time is not None:
+        las.gps_time = np.asarray(gps_time, np.float64)
     las.write(str(path))

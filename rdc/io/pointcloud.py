@@ -13,6 +13,7 @@ from rdc.errors import UserError
 
 log = logging.getLogger("rdc.io.pointcloud")
 
+SENSOR_PROPERTIES = ("sensor_x", "sensor_y", "sensor_z")  # PLY vertex properties: the scanner's position
 CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".e57", ".pcd", ".xyz", ".txt", ".pts")
 
 
@@ -23,6 +24,8 @@ class PointCloud:
     intensity: np.ndarray | None = None  # (N,) float32
     crs_wkt: str | None = None
     linear_unit: str | None = None  # the CRS's unit name when the file says it
+    sensor: np.ndarray | None = None  # (N, 3) float64: where the scanner was for each point, NaN if unknown
+    time: np.ndarray | None = None  # (N,) float64: acquisition time (LAS gps_time, PLY time), NaN if unknown
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -30,7 +33,7 @@ class PointCloud:
     def subset(self, mask_or_index) -> "PointCloud":
         pick = lambda a: None if a is None else a[mask_or_index]  # noqa: E731
         return PointCloud(self.xyz[mask_or_index], pick(self.rgb), pick(self.intensity),
-                          self.crs_wkt, self.linear_unit)
+                          self.crs_wkt, self.linear_unit, pick(self.sensor), pick(self.time))
 
     @staticmethod
     def concatenate(clouds: list["PointCloud"]) -> "PointCloud":
@@ -41,8 +44,15 @@ class PointCloud:
                      else np.zeros((len(c),) + width, np.float32) for c in clouds]
             return np.concatenate(parts).astype(np.float32)
 
+        def cat_unknown_nan(attr, width):
+            if all(getattr(c, attr) is None for c in clouds):
+                return None
+            return np.concatenate([np.asarray(getattr(c, attr), np.float64) if getattr(c, attr) is not None
+                                   else np.full((len(c),) + width, np.nan) for c in clouds])
+
         return PointCloud(np.concatenate([c.xyz for c in clouds]), cat("rgb", (3,)), cat("intensity", ()),
-                          clouds[0].crs_wkt if clouds else None)
+                          clouds[0].crs_wkt if clouds else None, None, cat_unknown_nan("sensor", (3,)),
+                          cat_unknown_nan("time", ()))
 
 
 def _normalize_colour(values: np.ndarray) -> np.ndarray:
@@ -63,6 +73,9 @@ def _read_las(path: Path) -> PointCloud:
     if {"red", "green", "blue"} <= names:
         rgb = _normalize_colour(np.stack([las.red, las.green, las.blue], axis=1))
     intensity = np.asarray(las.intensity, np.float32) if "intensity" in names else None
+    time = np.asarray(las.gps_time, np.float64) if "gps_time" in names else None
+    if time is not None and not time.any():  # formats 1 and 3 always hold the field: all zero is "none"
+        time = None
     crs_wkt, unit = None, None
     try:
         crs = las.header.parse_crs()
@@ -71,7 +84,7 @@ def _read_las(path: Path) -> PointCloud:
     if crs is not None:
         crs_wkt = crs.to_wkt()
         unit = crs.axis_info[0].unit_name if crs.axis_info else None
-    return PointCloud(xyz, rgb, intensity, crs_wkt, unit)
+    return PointCloud(xyz, rgb, intensity, crs_wkt, unit, time=time)
 
 
 def _read_ply(path: Path) -> PointCloud:
@@ -93,7 +106,11 @@ def _read_ply(path: Path) -> PointCloud:
         if key in names:
             intensity = np.asarray(vertex[key], np.float32)
             break
-    return PointCloud(xyz, rgb, intensity)
+    sensor = None
+    if set(SENSOR_PROPERTIES) <= set(names):
+        sensor = np.stack([np.asarray(vertex[k], np.float64) for k in SENSOR_PROPERTIES], axis=1)
+    time = next((np.asarray(vertex[k], np.float64) for k in ("gps_time", "time", "timestamp") if k in names), None)
+    return PointCloud(xyz, rgb, intensity, sensor=sensor, time=time)
 
 
 def _read_e57(path: Path) -> PointCloud:
@@ -111,7 +128,11 @@ def _read_e57(path: Path) -> PointCloud:
         if "colorRed" in data:
             rgb = _normalize_colour(np.stack([data["colorRed"], data["colorGreen"], data["colorBlue"]], 1))
         intensity = np.asarray(data["intensity"], np.float32) if "intensity" in data else None
-        clouds.append(PointCloud(xyz, rgb, intensity))
+        header = e57.get_header(index)
+        # read_scan(transform=True) gives the points in the file's frame: the scanner stood at the pose's origin
+        sensor = np.broadcast_to(np.asarray(header.translation, np.float64), xyz.shape).copy() \
+            if header.has_pose else None
+        clouds.append(PointCloud(xyz, rgb, intensity, sensor=sensor))
     return PointCloud.concatenate(clouds)
 
 
@@ -120,7 +141,26 @@ def _read_pcd(path: Path) -> PointCloud:
 
     cloud = o3d.io.read_point_cloud(str(path))
     rgb = np.asarray(cloud.colors, np.float32) if cloud.has_colors() else None
-    return PointCloud(np.asarray(cloud.points, np.float64), rgb)
+    xyz = np.asarray(cloud.points, np.float64)
+    viewpoint = _pcd_viewpoint(path)
+    sensor = np.broadcast_to(viewpoint, xyz.shape).copy() if viewpoint is not None else None
+    return PointCloud(xyz, rgb, sensor=sensor)
+
+
+def _pcd_viewpoint(path: Path) -> np.ndarray | None:
+    """The acquisition viewpoint's position of a PCD header (PCL: `VIEWPOINT tx ty tz qw qx qy qz`, in
+    the points' frame), None when absent or the default 0 0 0 1 0 0 0 (which PCL writes for "unknown")."""
+    with open(path, "rb") as handle:
+        for raw in handle:
+            line = raw.decode("ascii", "replace").strip()
+            if line.upper().startswith("VIEWPOINT"):
+                values = np.array(line.split()[1:8], np.float64)
+                if len(values) == 7 and np.allclose(values, [0, 0, 0, 1, 0, 0, 0]):
+                    return None
+                return values[:3] if len(values) >= 3 else None
+            if line.upper().startswith("DATA"):
+                return None
+    return None
 
 
 def _read_xyz(path: Path) -> PointCloud:
@@ -208,11 +248,17 @@ def write_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None,
 
 
 def write_cloud_ply(path: str | Path, cloud: PointCloud) -> None:
-    write_ply(path, cloud.xyz, cloud.rgb, cloud.intensity)
+    """The cloud, with the scanner positions as sensor_x/y/z properties when known (float32: local frame)."""
+    scalars = {}
+    if cloud.sensor is not None:
+        scalars = {name: cloud.sensor[:, axis].astype(np.float32) for axis, name in enumerate(SENSOR_PROPERTIES)}
+    write_ply(path, cloud.xyz, cloud.rgb, cloud.intensity, **scalars)
 
 
 def find_clouds(folder: Path) -> list[Path]:
-    return sorted(p for p in Path(folder).rglob("*") if p.is_file() and p.suffix.lower() in CLOUD_SUFFIXES)
+    """The clouds of a folder; a `<stem>_trajectory.txt` is the scanner's trajectory, not a cloud."""
+    return sorted(p for p in Path(folder).rglob("*") if p.is_file() and p.suffix.lower() in CLOUD_SUFFIXES
+                  and not p.stem.lower().endswith("_trajectory"))
 
 
 def ground_truth_cloud_dir(lidar_dir: Path, registration_dir: Path) -> Path:

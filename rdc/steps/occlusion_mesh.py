@@ -117,7 +117,9 @@ def merge_visibility(offsets_a, ids_a, offsets_b, ids_b):
     return np.concatenate([[0], np.cumsum(counts)]), pairs[:, 1]
 
 
-def oriented_normals(cloud_xyz, offsets, ids, centers, resolution):
+def oriented_normals(cloud_xyz, offsets, ids, centers, resolution, sensor=None):
+    """PCA normals turned towards the cameras and the scanner that see each point; points nothing
+    sees follow their nearest seen neighbour. Returns the normals and the seen mask."""
     pcd = to_open3d(cloud_xyz)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * resolution, max_nn=30))
     normals = np.asarray(pcd.normals).copy()
@@ -129,6 +131,10 @@ def oriented_normals(cloud_xyz, offsets, ids, centers, resolution):
     owner = np.repeat(np.arange(len(cloud_xyz)), counts)
     view_sum = np.zeros_like(cloud_xyz)
     np.add.at(view_sum, owner, center_table[ids] - cloud_xyz[owner])
+    if sensor is not None:
+        scanned = np.isfinite(sensor).all(axis=1)
+        view_sum[scanned] += sensor[scanned] - cloud_xyz[scanned]
+        seen |= scanned
     flip = seen & (np.einsum("ij,ij->i", normals, view_sum) < 0)
     normals[flip] *= -1
     if seen.any() and (~seen).any():  # unseen points follow their nearest seen neighbour
@@ -190,9 +196,12 @@ def splats(cloud_xyz, mesh, section, resolution):
 
 def mesh_input(ctx: Context, section, resolution):
     """Subsampled cloud points (+ reconstruction points where the scan lacks), their visibility (CSR
-    of image ids), the camera centres by image id, and the image names by id."""
+    of image ids), the camera centres by image id, the image names by id, and the scanner's
+    position for each point (NaN where unknown; None without any)."""
     cloud = read_point_cloud(ground_truth_cloud_dir(ctx.read("lidar"), ctx.read("registration")) / "cloud.ply")
-    points = cloud.xyz[voxel_subsample_index(cloud.xyz, resolution)]
+    subsample = voxel_subsample_index(cloud.xyz, resolution)
+    points = cloud.xyz[subsample]
+    sensor = cloud.sensor[subsample] if cloud.sensor is not None and section["scanner_rays"] else None
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
     reconstruction = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     model_xyz, model_offsets, model_ids, centers = reconstruction_visibility(reconstruction, lidar_from_model)
@@ -219,15 +228,21 @@ def mesh_input(ctx: Context, section, resolution):
         points = np.vstack([points, sfm_xyz])
         offsets = np.concatenate([offsets, offsets[-1] + sfm_offsets[1:]])
         ids = np.concatenate([ids, sfm_ids])
+        if sensor is not None:
+            sensor = np.vstack([sensor, np.full(sfm_xyz.shape, np.nan)])
     names = {image_id: reconstruction.image(image_id).name for image_id in centers}
-    return points, offsets, ids, centers, names
+    return points, offsets, ids, centers, names, sensor
 
 
-def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution):
+def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution, sensor=None):
     if len(points) < 100:
         raise UserError(f"only {len(points)} points to mesh (after subsampling at {resolution:.3g} m): "
                         "lower occlusion_mesh.mesh_resolution_m, or check the cloud")
     ray_point, ray_end = rays_of(points, offsets, ids, centers, section["max_rays_per_point"])
+    if sensor is not None:  # the scanner's lines of sight: exact, and one per point
+        scanned = np.flatnonzero(np.isfinite(sensor).all(axis=1))
+        ray_point = np.concatenate([ray_point, scanned])
+        ray_end = np.vstack([ray_end, sensor[scanned]])
     if section["unseen_ray_length"] > 0:
         unseen = np.flatnonzero(~seen)
         ray_point = np.concatenate([ray_point, unseen])
@@ -246,10 +261,11 @@ def run(ctx: Context) -> None:
         cloud_dir = ground_truth_cloud_dir(ctx.read("lidar"), ctx.read("registration"))
         summary = json.loads((cloud_dir / "summary.json").read_text())
         resolution = max(2 * summary["median_spacing_m"], 0.005)
-    points, offsets, ids, centers, names = mesh_input(ctx, section, resolution)
-    normals, seen = oriented_normals(points, offsets, ids, centers, resolution)
+    points, offsets, ids, centers, names, sensor = mesh_input(ctx, section, resolution)
+    normals, seen = oriented_normals(points, offsets, ids, centers, resolution, sensor)
     if section["method"] == "delaunay":
-        mesh, method_report = graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution)
+        mesh, method_report = graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution,
+                                             sensor)
     else:
         mesh, depth = poisson_mesh(points, normals, section, resolution)
         method_report = {"poisson_depth": depth}
@@ -265,12 +281,15 @@ def run(ctx: Context) -> None:
     finite = distance[np.isfinite(distance)]
     hist, edges = np.histogram(np.clip(finite, 0, 10 * resolution), bins=20)
     report = {"method": section["method"], "resolution_m": resolution, **method_report,
-              "points": len(points), "points_seen": int(seen.sum()), "triangles": len(mesh.triangles),
+              "points": len(points), "points_seen": int(seen.sum()),
+              "points_with_scanner_ray": int(np.isfinite(sensor).all(axis=1).sum()) if sensor is not None else 0,
+              "triangles": len(mesh.triangles),
               "splats": len(splat_mesh.triangles) // 2,
               "median_cloud_to_mesh_m": float(np.median(finite)) if len(finite) else None,
               "distance_histogram": {"edges_m": edges.tolist(), "counts": hist.tolist()}}
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    ctx.report.update({k: report[k] for k in ("method", "triangles", "splats", "points_seen", "points")})
+    ctx.report.update({k: report[k] for k in ("method", "triangles", "splats", "points_seen", "points",
+                                              "points_with_scanner_ray")})
     log.info(f"occlusion mesh ({section['method']}): {report['triangles']} triangles, {report['splats']} splats, "
              f"{seen.mean():.0%} of {len(points)} points with visibility")
 

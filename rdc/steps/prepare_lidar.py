@@ -1,5 +1,8 @@
 """prepare_lidar: read every cloud in Lidar/, shift by one float64 centroid, clean, align, merge.
 
+Scanner positions (rdc.io.scan_origins: E57 poses, PCD viewpoints, the config, a trajectory with the
+points' times) travel with the points as cloud.ply's sensor_x/y/z properties.
+
 Writes `centroid.txt` (x y z of the shift, metres, in the input's CRS) and `lidar/`:
 cloud.ply (merged, float32, local frame), scans/<name>.ply, scan_transforms/<name>.txt (4x4,
 local frame, merged_from_scan), scans.mlp (MeshLab project of the scans), summary.json.
@@ -14,6 +17,7 @@ import numpy as np
 
 from rdc.errors import UserError
 from rdc.geometry.cloud_ops import median_spacing, multiscale_icp, outlier_mask, voxel_subsample_index
+from rdc.io import scan_origins
 from rdc.io.meshlab import write_mlp
 from rdc.io.pointcloud import (CLOUD_SUFFIXES, PointCloud, find_clouds, read_point_cloud, suspected_unit,
                                write_cloud_ply)
@@ -86,12 +90,17 @@ def run(ctx: Context) -> None:
     paths = find_clouds(ctx.input("Lidar"))
     if not paths:
         raise UserError(f"{ctx.input('Lidar')}: no point cloud found (supported: {', '.join(CLOUD_SUFFIXES)})")
-    clouds = []
+    clouds, sensor_sources = [], {}
     for path in ctx.progress(paths, "reading", unit="file"):
         cloud = read_point_cloud(path)
         _warn_on_units(path.name, cloud)
         check_units(path, cloud)
+        cloud, sensor_sources[path.name] = scan_origins.resolve(path, cloud,
+                                                                section["sensor_positions"].get(path.name))
         clouds.append(cloud)
+    for name in set(section["sensor_positions"]) - {p.name for p in paths}:
+        raise UserError(f"prepare_lidar.sensor_positions: '{name}' is not a cloud of {ctx.input('Lidar')} "
+                        f"(found: {', '.join(p.name for p in paths)})")
     centroid = compute_centroid(clouds)
     np.savetxt(ctx.output("centroid.txt"), centroid[None], fmt="%.6f",
                header="centroid of the input clouds (x y z, CRS units); local = original - centroid")
@@ -102,9 +111,11 @@ def run(ctx: Context) -> None:
     names = _unique_names(paths)
     cleaned, files = [], []
     for name, path, cloud in ctx.progress(list(zip(names, paths, clouds)), "cleaning", unit="scan"):
-        local = PointCloud(cloud.xyz - centroid, cloud.rgb, cloud.intensity)
+        sensor = None if cloud.sensor is None else cloud.sensor - centroid
+        local = PointCloud(cloud.xyz - centroid, cloud.rgb, cloud.intensity, sensor=sensor)
         kept = clean(local, section)
-        files.append({"file": path.name, "points_read": len(cloud), "points_kept": len(kept)})
+        files.append({"file": path.name, "points_read": len(cloud), "points_kept": len(kept),
+                      "sensor_positions": sensor_sources[path.name]})
         log.info(f"{path.name}: {len(cloud)} points, {len(kept)} after cleaning")
         cleaned.append(kept)
 
@@ -116,8 +127,9 @@ def run(ctx: Context) -> None:
             files[i].update(icp_fitness=fitness, icp_rmse_m=rmse)
             if fitness < 0.3:
                 log.warning(f"{names[i]}: scan alignment fitness {fitness:.2f} is low; check the scan overlap")
-            xyz = cleaned[i].xyz @ transforms[i][:3, :3].T + transforms[i][:3, 3]
-            cleaned[i] = PointCloud(xyz, cleaned[i].rgb, cleaned[i].intensity)
+            move = lambda xyz: xyz @ transforms[i][:3, :3].T + transforms[i][:3, 3]  # noqa: E731
+            sensor = None if cleaned[i].sensor is None else move(cleaned[i].sensor)
+            cleaned[i] = PointCloud(move(cleaned[i].xyz), cleaned[i].rgb, cleaned[i].intensity, sensor=sensor)
 
     layers = []
     for name, cloud, transform in zip(names, cleaned, transforms):
@@ -132,6 +144,11 @@ def run(ctx: Context) -> None:
     write_cloud_ply(out / "cloud.ply", merged)
     summary = summarize(merged, centroid)
     summary["files"] = files
+    summary["points_with_sensor_position"] = (int(np.isfinite(merged.sensor).all(axis=1).sum())
+                                              if merged.sensor is not None else 0)
+    if summary["points_with_sensor_position"]:
+        log.info(f"scanner positions known for {summary['points_with_sensor_position']} of {len(merged)} points "
+                 f"(from {', '.join(sorted({s for s in sensor_sources.values() if s}))})")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     ctx.report.update({k: summary[k] for k in ("points", "median_spacing_m", "bbox_min", "bbox_max")})
     ctx.report["points_read"] = sum(f["points_read"] for f in files)

@@ -34,6 +34,7 @@ import pycolmap
 
 from rdc.config import section_hash
 from rdc.geometry.camera import CameraModel
+from rdc.geometry.dense_depth import local_spacing, nearest_point_per_pixel, normals_and_noise, supported_surface
 from rdc.geometry.frustum import PointBlocks, points_in_view, unoccluded
 from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import model_poses, photo_groups
@@ -43,13 +44,28 @@ from rdc.workspace import content_digest
 
 log = logging.getLogger("rdc.render_depth")
 MIN_DEPTH_M = 0.05
+DENSE_PLANE_SIGMAS = 3.0  # dense: a surface point on its scan point's tangent plane within 3 noise sigmas
+
+
+def scan_surface(xyz: np.ndarray, plane_sigmas: float) -> tuple:
+    """What dense ground truth checks the occlusion surface against: the points' local spacing,
+    their normals and the tolerance off their tangent plane (the scan's noise times `plane_sigmas`)."""
+    normals, noise_m = normals_and_noise(xyz)
+    log.debug(f"dense ground truth: scan noise {noise_m * 1000:.1f} mm, tangent-plane tolerance "
+              f"{plane_sigmas * noise_m * 1000:.1f} mm")
+    return local_spacing(xyz), normals, plane_sigmas * noise_m
 
 
 class FrameRenderer:
     def __init__(self, cloud_xyz: np.ndarray, meshes: list[o3d.geometry.TriangleMesh], threshold_m: float,
-                 keep_without_occluder: bool = False, boundary_px: int = 4, boundary_relative: float = 0.02):
+                 keep_without_occluder: bool = False, boundary_px: int = 4, boundary_relative: float = 0.02,
+                 dense_support: float = 0.0, surface: tuple | None = None):
         self.blocks = cloud_xyz if isinstance(cloud_xyz, PointBlocks) else PointBlocks(cloud_xyz)
         self.threshold = threshold_m
+        self.dense_support = dense_support  # > 0: dense ground truth (rdc.geometry.dense_depth)
+        if dense_support > 0 and surface is None:
+            surface = scan_surface(self.blocks.xyz, DENSE_PLANE_SIGMAS)
+        self.spacing_m, self.normals, self.plane_tolerance_m = surface or (None, None, None)
         self.keep_without_occluder = keep_without_occluder
         self.boundary_px, self.boundary_relative = boundary_px, boundary_relative
         self.scene = o3d.t.geometry.RaycastingScene()
@@ -83,15 +99,38 @@ class FrameRenderer:
     def ground_truth(self, camera: CameraModel, cam_from_world: np.ndarray, occlusion: np.ndarray,
                      counts: np.ndarray | None = None) -> np.ndarray:
         """Ground-truth depth; `counts` (H x W, zeros) receives the visible points per pixel."""
+        return self._measured_depth(camera, cam_from_world, occlusion, counts, False)[0]
+
+    def dense_ground_truth(self, camera: CameraModel, cam_from_world: np.ndarray, occlusion: np.ndarray,
+                           counts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(depth, measured): the measured ground truth, and the occlusion surface's depth where
+        scan points support it (rdc.geometry.dense_depth); `measured` marks the scan points' pixels."""
+        depth, owner = self._measured_depth(camera, cam_from_world, occlusion, counts, True)
+        measured = np.isfinite(depth)
+        rays = self._camera_rays(camera)[0]
+        supported = supported_surface(occlusion, measured, owner, self.blocks.xyz, self.spacing_m, self.normals,
+                                      self.plane_tolerance_m, rays, cam_from_world, self.dense_support)
+        supported &= ~self.boundary_mask(occlusion)
+        depth[supported] = occlusion[supported]
+        return depth, measured
+
+    def _measured_depth(self, camera, cam_from_world, occlusion, counts, with_owner: bool):
         depth = np.full(camera.width * camera.height, np.inf, np.float32)
-        for _, flat, z in self._visible_parts(camera, cam_from_world, occlusion):
+        parts = []
+        for index, flat, z in self._visible_parts(camera, cam_from_world, occlusion):
             np.minimum.at(depth, flat, z)
             if counts is not None:
                 np.add.at(counts.reshape(-1), flat, 1)
+            if with_owner:
+                parts.append((index, flat, z))
+        owner = None
+        if with_owner:
+            index, flat, z = (np.concatenate(a) for a in zip(*parts)) if parts else (np.zeros(0, np.int64),) * 3
+            owner = nearest_point_per_pixel(flat, z, index, depth.size)
         depth = depth.reshape(camera.height, camera.width)
         depth[self.boundary_mask(occlusion)] = np.inf
         depth[self.behind_visible_points(depth)] = np.inf
-        return depth
+        return depth, owner
 
     def visible_point_indices(self, camera: CameraModel, cam_from_world: np.ndarray,
                               occlusion: np.ndarray) -> np.ndarray:
@@ -224,7 +263,11 @@ def _render_frame(task) -> None:
         occlusion = renderer.occlusion(camera, pose)
         _save_npy(occlusion_path, occlusion)
     counts = np.zeros((camera.height, camera.width), np.int32) if _WORKER.get("confidence") else None
-    depth = renderer.ground_truth(camera, pose, occlusion, counts)
+    if renderer.dense_support > 0:
+        depth, measured = renderer.dense_ground_truth(camera, pose, occlusion, counts)
+        _save_png(folder / "measured" / f"{name}.png", measured.astype(np.uint8) * 255)
+    else:
+        depth = renderer.ground_truth(camera, pose, occlusion, counts)
     if counts is not None:
         target = folder / "confidence" / f"{name}.npz"
         target.parent.mkdir(exist_ok=True)
@@ -233,6 +276,13 @@ def _render_frame(task) -> None:
                             boundary_distance_px=renderer.boundary_distance_px(occlusion).astype(np.float16))
         os.replace(partial, target)
     _save_npy(folder / f"{name}.npy", depth)  # last: its presence marks the frame done
+
+
+def _save_png(target: Path, image: np.ndarray) -> None:
+    target.parent.mkdir(exist_ok=True)
+    partial = target.with_name(f".{target.stem}.partial.png")
+    cv2.imwrite(str(partial), image)
+    os.replace(partial, target)
 
 
 def _save_npy(target: Path, array: np.ndarray) -> None:
@@ -288,6 +338,8 @@ def run(ctx: Context) -> None:
         if section["min_views"] > 1:
             blocks = seen_by_enough_frames(ctx, blocks, mesh_paths, options, all_frames, section["min_views"],
                                            tasks)
+        if section["density"] == "dense":  # computed once here, not in every worker
+            options += (section["dense_support"], scan_surface(blocks.xyz, DENSE_PLANE_SIGMAS))
         render_all(ctx, tasks, blocks, mesh_paths, options)
     out = ctx.output("depth", directory=True)
     report = {}
@@ -296,8 +348,16 @@ def run(ctx: Context) -> None:
             os.replace(scratch / sequence, out / sequence)
             ctx.mark("depth", sequence, keys[sequence])
         coverage = [float(np.isfinite(np.load(out / sequence / f"{name}.npy")).mean()) for name, _, _ in frames]
-        report[sequence] = {"frames": len(frames), "mean_gt_pixel_share": float(np.mean(coverage)) if coverage else 0}
-        log.info(f"{sequence}: {len(frames)} frames, {report[sequence]['mean_gt_pixel_share']:.1%} of pixels with GT")
+        report[sequence] = {"frames": len(frames), "density": section["density"],
+                            "mean_gt_pixel_share": float(np.mean(coverage)) if coverage else 0}
+        measured_share = ""
+        if section["density"] == "dense":
+            shares = [float(np.mean(cv2.imread(str(out / sequence / "measured" / f"{name}.png"), cv2.IMREAD_GRAYSCALE) > 0))
+                      for name, _, _ in frames]
+            report[sequence]["mean_measured_pixel_share"] = float(np.mean(shares)) if shares else 0
+            measured_share = f" ({report[sequence]['mean_measured_pixel_share']:.1%} measured)"
+        log.info(f"{sequence}: {len(frames)} frames, {report[sequence]['mean_gt_pixel_share']:.1%} of pixels with "
+                 f"GT{measured_share}")
     (out / "report.json").write_text(json.dumps(report, indent=2))
     ctx.report.update(report)
 

@@ -227,13 +227,18 @@ def generate(out_dir: str | Path, preset: str = "small", seed: int = 0, lidar_no
             table.to_csv(input_dir / "Videos" / f"{seq.name}_metadata.csv", index=False)
 
     stations = INDOOR_STATIONS if indoor else None
-    points, colours = (scan(renderer, config.lidar_points, lidar_noise_m, rng, stations=stations, aerial_share=0.0,
-                            max_range_m=15.0) if indoor else scan(renderer, config.lidar_points, lidar_noise_m, rng))
+    points, colours, times, trajectory = (
+        scan(renderer, config.lidar_points, lidar_noise_m, rng, stations=stations, aerial_share=0.0, max_range_m=15.0)
+        if indoor else scan(renderer, config.lidar_points, lidar_noise_m, rng))
     lidar_from_scene = (rigid_matrix(np.eye(3), GEO_ORIGIN) if gps
                         else random_similarity(rng, (1.0, 1.0) if indoor else (0.2, 5.0)))
     (input_dir / "Lidar").mkdir(parents=True, exist_ok=True)
     scanned = points @ lidar_from_scene[:3, :3].T + lidar_from_scene[:3, 3]
-    write_las(input_dir / "Lidar" / "scan.las", scanned, colours, crs_epsg=2154)
+    write_las(input_dir / "Lidar" / "scan.las", scanned, colours, crs_epsg=2154, gps_time=times)
+    # The scanner's lines of sight: its trajectory, the points' gps_time placing each on it.
+    sensor = trajectory[:, 1:] @ lidar_from_scene[:3, :3].T + lidar_from_scene[:3, 3]
+    pd.DataFrame({"time": trajectory[:, 0], "x": sensor[:, 0], "y": sensor[:, 1], "z": sensor[:, 2]}).to_csv(
+        input_dir / "Lidar" / "scan_trajectory.csv", index=False, float_format="%.6f")
     np.savetxt(truth_dir / "lidar_from_scene.txt", lidar_from_scene, fmt="%.15g")
     if stations is not None:  # the scanner's positions, in the scan's frame
         np.savetxt(truth_dir / "scan_stations.txt",
