@@ -214,7 +214,7 @@ def _cmd_eval(args) -> int:
                        args.fpv and Path(args.fpv), args.min_depth, args.max_depth, args.scale,
                        args.interpolation, bar, poses, protocol=args.protocol, align=args.align,
                        align_per=args.align_per, crop=args.crop, invalid=args.invalid, ranges=_ranges(args.ranges),
-                       references=references, workers=args.workers)
+                       references=references, workers=args.workers, gt_pixels=args.gt_pixels)
     from rdc.eval.protocols import PROTOCOL_COLUMNS
 
     keys = CLI_COLUMNS.get(args.protocol, ("density", *PROTOCOL_COLUMNS[args.protocol]))
@@ -368,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where prediction NAME's <sequence>/poses.txt are (default: in its folder)")
     ev.add_argument("--interpolation", choices=("nearest", "linear"), default="nearest",
                     help="resizing of predictions of another resolution (same aspect ratio)")
+    ev.add_argument("--gt-pixels", choices=("all", "measured"), default="all",
+                    help="a dense dataset (render_depth.density: dense): score on every GT pixel, or only "
+                         "on the scan points' own (<sequence>/measured/<frame>.png)")
     ev.add_argument("--workers", type=int, default=0, help="processes (0: one per CPU, at most 8)")
     ev.add_argument("--out", default="report", help="report folder")
     ev.set_defaults(func=_cmd_eval)

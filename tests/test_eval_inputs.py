@@ -81,3 +81,40 @@ def test_bad_option_values(dataset):
     assert_one_line_error(run_eval(dataset, "--ranges", "0,ten"), "--ranges")
     assert_one_line_error(run_eval(dataset, "--ranges", "10,5"), "--ranges")
     assert_one_line_error(run_eval(dataset, "--min-depth", "50", "--max-depth", "10"), "--min-depth")
+
+
+def test_gt_pixels_measured_scores_only_the_scan_points_of_a_dense_dataset(tmp_path):
+    """A dense map whose surface pixels disagree with the prediction by 50 % and whose measured
+    pixels agree exactly: `--gt-pixels all` sees the surface pixels, `measured` only the scan's."""
+    import json
+
+    import cv2
+
+    rng = np.random.default_rng(1)
+    for name in ("gt", "pred"):
+        (tmp_path / name / "seq").mkdir(parents=True)
+    (tmp_path / "gt" / "seq" / "measured").mkdir()
+    for i in range(2):
+        depth = rng.uniform(2, 40, (30, 40)).astype(np.float32)
+        measured = rng.random((30, 40)) < 0.2
+        np.save(tmp_path / "gt" / "seq" / f"{i:06d}.npy", depth)
+        cv2.imwrite(str(tmp_path / "gt" / "seq" / "measured" / f"{i:06d}.png"), measured.astype(np.uint8) * 255)
+        np.save(tmp_path / "pred" / "seq" / f"{i:06d}.npy", np.where(measured, depth, depth * 1.5))
+    scores = {}
+    for pixels in ("all", "measured"):
+        result = run_eval(tmp_path, "--gt-pixels", pixels)
+        assert result.returncode == 0, result.stderr
+        summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+        assert summary["settings"]["gt_pixels"] == pixels
+        scores[pixels] = summary["predictors"]["p"]
+    assert scores["measured"]["abs_rel"] < 1e-6
+    assert scores["all"]["abs_rel"] > 0.3  # 80 % of the pixels 50 % off
+
+
+def test_a_measured_mask_of_another_size_is_one_line(dataset):
+    import cv2
+
+    (dataset / "gt" / "seq" / "measured").mkdir()
+    for i in range(2):
+        cv2.imwrite(str(dataset / "gt" / "seq" / "measured" / f"{i:06d}.png"), np.full((10, 10), 255, np.uint8))
+    assert_one_line_error(run_eval(dataset, "--gt-pixels", "measured"), "measured/000000.png", "10x10")

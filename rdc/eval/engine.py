@@ -58,7 +58,7 @@ def _frames(chunk):
     """(index, frame, gt, {name: prediction}) of each frame of a chunk."""
     job, preds = _STATE["job"], _STATE["preds"]
     for index, frame in chunk:
-        gt = load_gt(job.dataset, frame)
+        gt = load_gt(job.dataset, frame, job.settings.gt_pixels)
         yield index, frame, gt, {name: pred.load(frame, gt.shape) for name, pred in preds.items()}
 
 

@@ -66,14 +66,41 @@ def _reason(exc: Exception) -> str:
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
-def load_gt(dataset: Path, frame: str) -> np.ndarray:
+def load_gt(dataset: Path, frame: str, gt_pixels: str = "all") -> np.ndarray:
+    """The frame's ground truth; with gt_pixels 'measured', a dense dataset's surface pixels (those
+    `<sequence>/measured/<frame>.png` does not mark) are left out."""
     path = Path(dataset) / f"{frame}.npy"
     if not path.is_file():
         raise UserError(f"{path}: ground truth not found")
     gt = np.squeeze(_load_npy(path))
     if gt.ndim != 2:
         raise UserError(f"{path}: ground truth of shape {gt.shape}, expected a 2-D depth map")
+    if gt_pixels == "measured":
+        mask = measured_mask(path)
+        if mask is not None:
+            if mask.shape != gt.shape:
+                raise UserError(f"{measured_path(path)}: {mask.shape[1]}x{mask.shape[0]}, the ground truth is "
+                                f"{gt.shape[1]}x{gt.shape[0]}")
+            gt = np.where(mask, gt, np.inf).astype(gt.dtype)
     return gt
+
+
+def measured_path(gt_path: Path) -> Path:
+    return gt_path.parent / "measured" / f"{gt_path.stem}.png"
+
+
+def measured_mask(gt_path: Path) -> np.ndarray | None:
+    """Which pixels of a dense ground-truth map hold a scan point's own depth (None: a sparse map,
+    every GT pixel is measured)."""
+    import cv2
+
+    path = measured_path(Path(gt_path))
+    if not path.is_file():
+        return None
+    mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if mask is None:
+        raise UserError(f"{path}: not a readable PNG; re-export the dataset")
+    return mask > 0
 
 
 class Prediction:

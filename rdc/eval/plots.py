@@ -275,7 +275,7 @@ def plot_samples(out: Path, dataset: Path, frames: list[str], preds: dict, setti
     cmap = plt.get_cmap("turbo").with_extremes(bad="black")
     rows = []
     for row, frame in zip(axes, picks):
-        gt = load_gt(dataset, frame)
+        gt = load_gt(dataset, frame, settings.gt_pixels)
         if with_image:
             if images[frame] is not None:
                 row[0].imshow(cv2.imread(str(images[frame]))[:, :, ::-1])

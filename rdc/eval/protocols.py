@@ -48,6 +48,9 @@ PROTOCOL_COLUMNS = {
 PROTOCOLS = tuple(PROTOCOL_DEFAULTS)
 
 
+GT_PIXELS = ("all", "measured")  # a dense dataset: every GT pixel, or only the scan points' own
+
+
 @dataclass(frozen=True)
 class Settings:
     protocol: str = "rdc"
@@ -60,6 +63,7 @@ class Settings:
     invalid: str = "fail"
     odometry: bool = False
     ranges: tuple = field(default_factory=tuple)
+    gt_pixels: str = "all"  # measured: only the scan points' pixels of a dense dataset
 
     @property
     def columns(self) -> tuple:
@@ -83,7 +87,8 @@ class Settings:
 
 def resolve_settings(protocol: str = "rdc", min_depth: float | None = None, max_depth: float | None = None,
                      crop: str | None = None, align: str | None = None, align_per: str = "image",
-                     invalid: str | None = None, scale: str = "none", ranges=None) -> Settings:
+                     invalid: str | None = None, scale: str = "none", ranges=None,
+                     gt_pixels: str = "all") -> Settings:
     """The protocol's defaults, overridden by every option given (None: the protocol's)."""
     if protocol not in PROTOCOL_DEFAULTS:
         raise UserError(f"--protocol {protocol!r}: one of {', '.join(PROTOCOLS)}")
@@ -101,7 +106,7 @@ def resolve_settings(protocol: str = "rdc", min_depth: float | None = None, max_
         clip=base["clip"], crop=base["crop"] if crop is None else crop,
         align=base["align"] if align is None else align, align_per=align_per,
         invalid=base["invalid"] if invalid is None else invalid, odometry=scale == "odometry",
-        ranges=tuple(float(r) for r in (ranges or ())))
+        ranges=tuple(float(r) for r in (ranges or ())), gt_pixels=gt_pixels)
     check_settings(settings)
     return settings
 
@@ -111,7 +116,8 @@ def check_settings(s: Settings) -> None:
         raise UserError(f"depth range {s.min_depth} to {s.max_depth} m: need 0 <= --min-depth < --max-depth")
     for option, value, allowed in (("--crop", s.crop, tuple(CROPS)), ("--align", s.align, ALIGNMENTS),
                                    ("--align-per", s.align_per, ALIGN_PER),
-                                   ("--invalid", s.invalid, INVALID_POLICIES)):
+                                   ("--invalid", s.invalid, INVALID_POLICIES),
+                                   ("--gt-pixels", s.gt_pixels, GT_PIXELS)):
         if value not in allowed:
             raise UserError(f"{option} {value!r}: one of {', '.join(allowed)}")
     if len(s.ranges) == 1 or any(b <= a for a, b in zip(s.ranges, s.ranges[1:])):

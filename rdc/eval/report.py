@@ -36,10 +36,12 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
              scale: str = "none", interpolation: str = "nearest", progress=None,
              prediction_poses: dict[str, Path] | None = None, *, protocol: str = "rdc", align: str | None = None,
              align_per: str = "image", crop: str | None = None, invalid: str | None = None, ranges=None,
-             references: dict[str, Path] | None = None, workers: int | None = None) -> dict:
+             references: dict[str, Path] | None = None, workers: int | None = None,
+             gt_pixels: str = "all") -> dict:
     """Score every predictor (and reference predictor) and write the report into `out`; returns
     {name: overall metrics and counts}. None options take the protocol's default."""
-    settings = resolve_settings(protocol, min_depth, max_depth, crop, align, align_per, invalid, scale, ranges)
+    settings = resolve_settings(protocol, min_depth, max_depth, crop, align, align_per, invalid, scale, ranges,
+                                gt_pixels)
     dataset, out = Path(dataset), Path(out)
     units = dataset_units(dataset, settings)
     frames = dataset_frames(dataset, list_file)

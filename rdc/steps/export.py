@@ -5,7 +5,9 @@ in the first frame's camera, in dataset.yaml's units; NaN rows for frames withou
 camera.yaml (COLMAP model and params), `<frame>.jpg` and `<frame>.npy` (float32 depth, inf invalid),
 optional `<frame>.png` (KITTI: uint16 depth * 256, 0 invalid), metadata.csv, interpolated.txt,
 not_registered.txt, visualization.mp4 (2x2: image, ground truth, blend, occlusion depth; an orange
-border on interpolated frames). With `output_width`, images are resized (area), depth min-pooled
+border on interpolated frames). Dense ground truth (render_depth.density: dense) adds
+`measured/<frame>.png` (255: the pixel holds a scan point's own depth; 0: the occlusion surface's).
+With `output_width`, images are resized (area), depth min-pooled
 (the nearest point of each output pixel) and the intrinsics scaled to match. `<output>/dataset.yaml`
 (also in the workspace's export/) says the unit of every length, where the scale comes from, and the
 registration's verdict overall and per sequence (rdc.io.dataset_yaml).
@@ -83,6 +85,19 @@ def save_npy(path: Path, array: np.ndarray) -> None:
         raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
 
 
+def read_measured(path: Path) -> np.ndarray | None:
+    """render_depth's dense mask (scan points' pixels), None for sparse ground truth."""
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) > 0 if path.is_file() else None
+
+
+def pooled_measured(depth_m: np.ndarray, measured: np.ndarray, out_camera: CameraModel) -> np.ndarray:
+    """The mask at the output size: a pooled pixel is measured when the depth it keeps (the block's
+    nearest) is a measured one."""
+    pooled = min_pool_depth(depth_m, out_camera.width, out_camera.height)
+    pooled_measured_depth = min_pool_depth(np.where(measured, depth_m, np.inf), out_camera.width, out_camera.height)
+    return np.isfinite(pooled) & (pooled_measured_depth == pooled)
+
+
 def kitti_png_path(target: Path, name: str, image_suffix: str) -> Path:
     """`<frame>.png`, or `kitti_depth/<frame>.png` where the frame's own image is a PNG already."""
     return target / ("kitti_depth" if image_suffix == ".png" else "") / f"{name}.png"
@@ -107,16 +122,21 @@ def export_sequence(target: Path, names: list[str], images: list[Path], poses: l
         for name, image, frame_status in progress(rendered, f"export: {target.name}", unit="frame", logger="rdc.export"):
             depth = np.load(depth_dir / f"{name}.npy")
             occlusion = np.load(depth_dir / "occlusion" / f"{name}.npy") if video else None
+            measured = read_measured(depth_dir / "measured" / f"{name}.png")
             if out_camera is camera:
                 shutil.copy(image, target / f"{name}{image.suffix.lower()}")
                 rgb = read_rgb(image) if video else None
             else:
                 rgb = cv2.resize(read_rgb(image), (out_camera.width, out_camera.height), interpolation=cv2.INTER_AREA)
                 imwrite(target / f"{name}.jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+                measured = None if measured is None else pooled_measured(depth, measured, out_camera)
                 depth = min_pool_depth(depth, out_camera.width, out_camera.height)
                 if video:
                     occlusion = min_pool_depth(occlusion, out_camera.width, out_camera.height, invalid=0.0)
             save_npy(target / f"{name}.npy", depth)
+            if measured is not None:  # dense ground truth: which pixels are the scan points' own
+                (target / "measured").mkdir(exist_ok=True)
+                imwrite(target / "measured" / f"{name}.png", measured.astype(np.uint8) * 255)
             if section["kitti_png"]:
                 png = kitti_png_path(target, name, image.suffix.lower() if out_camera is camera else ".jpg")
                 png.parent.mkdir(exist_ok=True)
@@ -230,7 +250,22 @@ def describe_dataset(ctx: Context, sequences: dict, lidar_from_model: Sim3) -> d
     reference = read_metric_reference(ctx.read("georegistered"))
     report_path = ctx.read("registration") / "report.json"
     registration = json.loads(report_path.read_text()) if report_path.is_file() else {}
-    return describe(reference, registration, sequences, lidar_from_model.scale)
+    description = describe(reference, registration, sequences, lidar_from_model.scale)
+    description["ground_truth"] = ground_truth_block(ctx.read("depth") / "report.json")
+    return description
+
+
+def ground_truth_block(depth_report_path: Path) -> dict:
+    """dataset.yaml's word on the depth maps: sparse (every GT pixel a scan point's own depth) or
+    dense (measured/<frame>.png marks those; the other GT pixels are the occlusion surface's)."""
+    report = json.loads(depth_report_path.read_text()) if depth_report_path.is_file() else {}
+    dense = any(isinstance(v, dict) and v.get("density") == "dense" for v in report.values())
+    block = {"density": "dense" if dense else "sparse"}
+    if dense:
+        block["measured_pixels"] = "<sequence>/measured/<frame>.png (255: a scan point's own depth)"
+        block["measured_share"] = {name: round(v["mean_measured_pixel_share"], 4) for name, v in report.items()
+                                   if isinstance(v, dict) and "mean_measured_pixel_share" in v}
+    return block
 
 
 STEP = Step(
