@@ -190,6 +190,9 @@ SCHEMA: dict[str, Any] = {
                                   "cloud points", choices=("auto", "on", "off")),
         "camera_visibility_images": _opt(200, int, "images giving direct visibility at most (spread over the "
                                          "model; bounds time and memory)", min=1),
+        "video_frames": _opt(0, int, "localized video frames (spread over the videos) whose direct visibility "
+                             "is given to the points no SfM image sees (0: none; the mesh then depends on every "
+                             "video, and adding one remakes it and every depth map)", min=0),
         "scanner_rays": _opt(True, bool, "use the scanner's lines of sight (sensor positions from "
                              "prepare_lidar) as visibility, besides the cameras'"),
         "add_reconstruction_points": _opt(True, bool, "mesh the reconstruction's reliable points with the "

@@ -68,7 +68,7 @@ class Pipeline:
         """For each artifact the step reads, the last earlier step that writes it."""
         index = self.steps.index(step)
         found = {}
-        for artifact in step.reads:
+        for artifact in step.reads_for(self.config):
             for earlier in reversed(self.steps[:index]):
                 if artifact in earlier.writes:
                     found[artifact] = earlier
@@ -79,7 +79,7 @@ class Pipeline:
         digests = {f"input:{rel}": digest(Path(self.config["input"]) / rel) for rel in step.inputs}
         partial = dict(step.partial_reads)
         digests.update({artifact: partial[artifact](self.workspace.root) if artifact in partial
-                        else digest(self.workspace.path(artifact)) for artifact in step.reads})
+                        else digest(self.workspace.path(artifact)) for artifact in step.reads_for(self.config)})
         for key in step.config_files:
             value = self.config
             for part in key.split("."):

@@ -46,6 +46,20 @@ class Step:
     # only: that digest replaces the artifact's, and a rerun of its producer alone does not make the
     # step stale (the SfM does not redo itself when a video is added).
     partial_reads: tuple[tuple[str, Callable[[Path], str]], ...] = ()
+    # (artifact, dotted config key): artifacts read only when that option is set (not 0, false or
+    # empty), so that the step depends on them, and goes stale with them, only then.
+    optional_reads: tuple[tuple[str, str], ...] = ()
+
+    def reads_for(self, config: dict) -> tuple[str, ...]:
+        """What the step reads under `config`: `reads` and the optional reads switched on."""
+        extra = []
+        for artifact, key in self.optional_reads:
+            value = config
+            for part in key.split("."):
+                value = value.get(part) if isinstance(value, dict) else None
+            if value:
+                extra.append(artifact)
+        return self.reads + tuple(a for a in extra if a not in self.reads)
 
 
 @dataclass

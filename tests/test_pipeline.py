@@ -135,3 +135,24 @@ def test_failing_step_keeps_its_previous_manifest_and_leaves_no_temporary_output
     assert (root / "ws" / ".rdc" / "double.json").read_text() == manifest
     assert not (root / "ws" / ".tmp-double").exists()
     assert _states(pipeline)["double"][0] == "stale"  # the previous done state stays until a rerun commits
+
+
+def test_an_optional_read_makes_a_dependency_only_when_its_option_is_on(root):
+    """occlusion_mesh reads the videos' trajectories only with video_frames > 0: the engine's
+    optional_reads. Off, a rerun of that producer leaves the step done; on, it makes it stale."""
+    from rdc.step import Step
+
+    def _summary(ctx):
+        extra = ctx.read("extra.txt").read_text() if ctx.config["toy"].get("with_extra") else ""
+        ctx.output("summary.txt").write_text((ctx.read("double") / "value.txt").read_text() + extra)
+
+    extra = Step("extra", "an artifact of its own", lambda ctx: ctx.output("extra.txt").write_text("7"),
+                 writes=("extra.txt",))
+    summary = Step("summary", "double, and the extra when asked", _summary, config_keys=("toy",),
+                   reads=("double",), writes=("summary.txt",), optional_reads=(("extra.txt", "toy.with_extra"),))
+    for with_extra, expected in ((False, "done"), (True, "stale")):
+        config = {**toy_config(root), "toy": {"factor": 1, "with_extra": with_extra}}
+        pipeline = Pipeline(config, [*TOY_STEPS[:2], extra, summary])
+        pipeline.run()
+        pipeline.run(only="extra", force=True)
+        assert _states(pipeline)["summary"][0] == expected, _states(pipeline)["summary"]

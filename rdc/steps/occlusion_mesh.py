@@ -1,8 +1,11 @@
 """occlusion_mesh: a surface that hides what cameras cannot see, built from the unordered cloud.
 
 Visibility transfer: each cloud point (subsampled at `mesh_resolution_m`) takes the images that see
-the nearest reconstruction point within `visibility_distance_m`. Its PCA normal is oriented towards
-those cameras (for points no camera sees, like their nearest oriented neighbour).
+the nearest reconstruction point within `visibility_distance_m`; where the SfM is sparse, the images
+that see it directly (the cloud splatted at each image's pose), and with `video_frames`, localized
+video frames beyond the SfM's too. The scanner's position of each point, when known, adds its line
+of sight. Its PCA normal is oriented towards those cameras and the scanner (for points nothing
+sees, like their nearest oriented neighbour).
 
 Default method `delaunay` (Labatut et al. 2009): the points' tetrahedra are labelled free or matter
 by a graph cut over the point-camera rays (rdc.geometry.delaunay_mesh); the surface is closed, so a
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -82,18 +86,46 @@ def use_camera_visibility(setting: str, reconstruction_points: int, cloud_points
     return setting == "on"
 
 
-def direct_visibility(points: np.ndarray, reconstruction: pycolmap.Reconstruction, lidar_from_model: Sim3,
-                      resolution: float, max_images: int, progress=lambda items, *a, **k: items):
-    """(offsets, image ids) CSR of the points each registered image sees directly: the nearest point
-    in its pixel of the cloud splatted at the image's pose (at most `max_images` images, evenly spread,
-    each at up to 1024 px: memory bounded by images x pixels)."""
-    ids = sorted(reconstruction.reg_image_ids())
-    ids = [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, min(max_images, len(ids))).astype(int))]
-    owners, seen_by = [], []
-    for image_id in progress(ids, "visibility from the cameras", unit="image"):
+def spread(items: list, count: int) -> list:
+    """At most `count` of `items`, evenly spread."""
+    return [items[i] for i in np.unique(np.linspace(0, len(items) - 1, min(count, len(items))).astype(int))] \
+        if items else []
+
+
+def model_views(reconstruction: pycolmap.Reconstruction, lidar_from_model: Sim3, max_images: int) -> list:
+    """(image id, camera, cam_from_world in the cloud frame, centre, name) of at most `max_images`
+    registered images, evenly spread."""
+    views = []
+    for image_id in spread(sorted(reconstruction.reg_image_ids()), max_images):
         image = reconstruction.image(image_id)
-        camera, _ = scaled_camera(CameraModel.from_pycolmap(image.camera))
         pose = lidar_from_model.transform_cam_from_world(np.asarray(image.cam_from_world().matrix()))
+        views.append((image_id, CameraModel.from_pycolmap(image.camera), pose, -pose[:, :3].T @ pose[:, 3],
+                      image.name))
+    return views
+
+
+def video_frame_views(trajectories: Path, lidar_from_model: Sim3, max_frames: int, first_id: int) -> list:
+    """model_views of the localized videos' frames: `max_frames` in all, shared by the videos in
+    proportion to their frames, numbered from `first_id` on (after the SfM's image ids)."""
+    models = [pycolmap.Reconstruction(str(d / "model")) for d in sorted(trajectories.iterdir())
+              if (d / "model").is_dir()]
+    total = sum(m.num_reg_images() for m in models) or 1
+    views = []
+    for model in models:
+        share = max(1, round(max_frames * model.num_reg_images() / total))
+        views += [(first_id + len(views) + k, *view[1:])
+                  for k, view in enumerate(model_views(model, lidar_from_model, share))]
+    return views
+
+
+def direct_visibility(points: np.ndarray, views: list, resolution: float, progress=lambda items, *a, **k: items,
+                      label: str = "visibility from the cameras"):
+    """(offsets, image ids) CSR of the points each view sees directly: the nearest point in its
+    pixel of the cloud splatted at the view's pose (each at up to 1024 px: memory bounded by views x
+    pixels)."""
+    owners, seen_by = [], []
+    for image_id, camera, pose, _, _ in progress(views, label, unit="image"):
+        camera, _ = scaled_camera(camera)
         visible = visible_points(points, camera, pose, resolution)
         owners.append(visible)
         seen_by.append(np.full(len(visible), image_id))
@@ -205,14 +237,21 @@ def mesh_input(ctx: Context, section, resolution):
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
     reconstruction = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     model_xyz, model_offsets, model_ids, centers = reconstruction_visibility(reconstruction, lidar_from_model)
+    frame_names = {image_id: reconstruction.image(image_id).name for image_id in centers}
     offsets, ids = transfer_visibility(points, model_xyz, model_offsets, model_ids,
                                        section["visibility_distance_m"])
     if use_camera_visibility(section["camera_visibility"], len(model_xyz), len(points)):
         log.info(f"{len(model_xyz)} reconstruction points for {len(points)} cloud points: visibility from the "
                  "cameras directly too (occlusion_mesh.camera_visibility)")
-        offsets, ids = merge_visibility(offsets, ids, *direct_visibility(points, reconstruction, lidar_from_model,
-                                                                         resolution, section["camera_visibility_images"],
-                                                                         ctx.progress))
+        views = model_views(reconstruction, lidar_from_model, section["camera_visibility_images"])
+        offsets, ids = merge_visibility(offsets, ids, *direct_visibility(points, views, resolution, ctx.progress))
+    if section["video_frames"] > 0:  # the localized frames beyond the SfM's: issue 14's visibility
+        views = video_frame_views(ctx.read("trajectories"), lidar_from_model, section["video_frames"],
+                                  max(centers, default=0) + 1)
+        offsets, ids = merge_visibility(offsets, ids, *direct_visibility(points, views, resolution, ctx.progress,
+                                                                         "visibility from the video frames"))
+        centers.update({view[0]: view[3] for view in views})
+        frame_names.update({view[0]: view[4] for view in views})
     if section["add_reconstruction_points"] and ctx.config["lidar"] != "none":
         # Surfaces the cameras saw but the scan missed still have to occlude: the reconstruction's
         # reliable points join the mesh input, with their own visibility. The Delaunay surface
@@ -230,8 +269,7 @@ def mesh_input(ctx: Context, section, resolution):
         ids = np.concatenate([ids, sfm_ids])
         if sensor is not None:
             sensor = np.vstack([sensor, np.full(sfm_xyz.shape, np.nan)])
-    names = {image_id: reconstruction.image(image_id).name for image_id in centers}
-    return points, offsets, ids, centers, names, sensor
+    return points, offsets, ids, centers, frame_names, sensor
 
 
 def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution, sensor=None):
@@ -275,9 +313,13 @@ def run(ctx: Context) -> None:
     o3d.io.write_triangle_mesh(str(out / "splats.ply"), splat_mesh)
     np.savez_compressed(out / "visibility.npz", points=points.astype(np.float32), offsets=offsets, image_ids=ids,
                         known_ids=np.array(list(names)), known_names=np.array(list(names.values())))
-    if section["colmap_vis"]:
+    if section["colmap_vis"]:  # the images of georegistered/model only (not the video frames beyond)
         write_ply(out / "fused.ply", points)
-        write_fused_vis(out / "fused.ply.vis", offsets, ids)
+        model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
+        in_model = np.isin(ids, np.array(model.reg_image_ids(), int))
+        owner = np.repeat(np.arange(len(points)), np.diff(offsets))
+        kept_offsets = np.concatenate([[0], np.cumsum(np.bincount(owner[in_model], minlength=len(points)))])
+        write_fused_vis(out / "fused.ply.vis", kept_offsets, ids[in_model])
     finite = distance[np.isfinite(distance)]
     hist, edges = np.histogram(np.clip(finite, 0, 10 * resolution), bins=20)
     report = {"method": section["method"], "resolution_m": resolution, **method_report,
@@ -300,5 +342,7 @@ STEP = Step(
     run=run,
     config_keys=("occlusion_mesh", "lidar"),
     reads=("lidar", "registration", "georegistered"),
+    # the videos' frames only when asked: adding a video then remakes the mesh (and every depth map)
+    optional_reads=(("trajectories", "occlusion_mesh.video_frames"),),
     writes=("occlusion",),
 )
