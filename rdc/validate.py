@@ -68,7 +68,7 @@ def _existence_problems(config: dict, source: Path) -> list[Problem]:
         existing = next((p for p in (target, *target.parents) if p.exists()), None)
         if existing is not None and not existing.is_dir():
             problems.append(Problem(key, f"{existing} is a file, not a folder"))
-        elif existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        elif existing is not None and not os.access(existing, os.W_OK | os.X_OK, effective_ids=True):
             problems.append(Problem(key, f"{existing} is not writable (permission denied)"))
     return problems
 
@@ -163,10 +163,10 @@ def file_problems(config: dict) -> list[Problem]:
 def validate_config(config: dict) -> list[Problem]:
     """Every problem of a loaded config (`rdc.config.load_config`) against the disk, errors first."""
     problems = path_problems(config)
-    if not any(p.where == "input" and p.severity == ERROR for p in problems):
+    if not any(p.severity == ERROR for p in problems):  # folders to fix first: the rest may follow from them
         problems += layout_problems(config)
         problems += crs_problems(config)
-    problems += file_problems(config)
+        problems += file_problems(config)
     return sorted(problems, key=lambda p: p.severity != ERROR)
 
 
