@@ -265,8 +265,9 @@ def _config_problems(config: dict, report: Report) -> None:
 
 
 def preflight(config: dict, quiet: bool = False) -> Report:
-    """The report of `rdc check`; `quiet` (rdc run): logs the summary line only, and raises a UserError
-    when the estimated disk need exceeds the free space."""
+    """The report of `rdc check`; `quiet` (rdc run): logs the summary line and the warnings, and raises
+    a UserError when the estimated disk need exceeds the free space (its only error; the steps say the
+    rest in their own words)."""
     source = Path(config["input"])
     report = Report()
     lidar = config.get("lidar", "auto") != "none"
@@ -281,14 +282,14 @@ def preflight(config: dict, quiet: bool = False) -> Report:
                                        f"{'x'.join(map(str, g['size'])) if g['size'] else 'size unknown'}, "
                                        f"GPS in {g['gps']} of {g['photos']}" for g in groups]))
     report.sections.append(("videos", [_video_line(v) for v in videos]))
-    for v in videos:
+    for v in videos:  # prepare_videos stops on these with its own message; here they are said early
         if not v["opened"]:
-            report.errors.append(f"{v['name']}: cannot open the video (unknown codec or broken file)")
+            report.warnings.append(f"{v['name']}: cannot open the video (unknown codec or broken file)")
         elif v["metadata"] is not None and abs(v["metadata"] - v["frames"]) > 1:
             report.warnings.append(f"{v['name']}: its metadata CSV has {v['metadata']} rows for about "
                                    f"{v['frames']} frames (prepare_videos counts the decodable frames)")
     if not groups and not videos:
-        report.errors.append(f"{source}: no photo in Pictures/ and no video in Videos/")
+        report.warnings.append(f"{source}: no photo in Pictures/ and no video in Videos/: nothing to reconstruct")
     e = report.estimate = estimate(clouds, groups, videos, config)
     e["inputs"] = (f"{len(clouds)} cloud(s) ({human(e['cloud_points'])} points), "
                    f"{sum(g['photos'] for g in groups)} photos, {len(videos)} video(s) "
