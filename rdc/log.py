@@ -101,7 +101,9 @@ def native_output_to(log_file: str | Path | None):
     _console = sys.stderr
     handlers = [h for h in logging.getLogger("rdc").handlers
                 if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)]
-    old_streams = [h.setStream(_console) for h in handlers]
+    old_streams = [h.stream for h in handlers]  # (setStream returns None when the stream is the same)
+    for handler in handlers:
+        handler.setStream(_console)
     if log_file:
         Path(log_file).parent.mkdir(parents=True, exist_ok=True)
     log_fd = os.open(target, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)

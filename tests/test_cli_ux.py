@@ -211,3 +211,11 @@ def test_ci_runs_exactly_the_readme_commands():
 def test_licence_is_mit():
     text = (ROOT / "LICENSE").read_text()
     assert text.startswith("MIT License") and "WITHOUT WARRANTY OF ANY KIND" in text
+
+
+def test_logging_still_works_after_a_command_run_in_process(capsys, tmp_path):
+    """main() inside a test (no real terminal to swap): its handlers keep a stream afterwards."""
+    assert main(["metadata", "--from", "gpx", str(tmp_path / "missing.gpx"), "--frames", "2", "--fps", "1"]) != 0
+    logging.getLogger("rdc.test").info("after the command")
+    err = capsys.readouterr().err
+    assert "after the command" in err and "Logging error" not in err
