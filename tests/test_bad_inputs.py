@@ -60,7 +60,8 @@ def _keep_logging():
 
 
 def snapshot(folder: Path) -> dict:
-    """Every file's bytes (a link's target) under `folder`, the log and the run report left out."""
+    """Every file's bytes (a link's target; size, time and inode above 1 MB) under `folder`, the log and the
+    run report left out."""
     out = {}
     for path in sorted(Path(folder).rglob("*")):
         rel = path.relative_to(folder).as_posix()
@@ -69,7 +70,8 @@ def snapshot(folder: Path) -> dict:
         if path.is_symlink():
             out[rel] = "-> " + os.readlink(path)
         elif path.is_file():
-            out[rel] = path.read_bytes()
+            stat = path.stat()  # a large file rewritten, even identically, gets another inode or time
+            out[rel] = path.read_bytes() if stat.st_size < 1 << 20 else (stat.st_size, stat.st_mtime_ns, stat.st_ino)
     return out
 
 
@@ -469,7 +471,8 @@ def test_write_failure_during_export_keeps_the_previous_dataset(exported_copy):
     before, workspace = snapshot(root / "output"), snapshot(root / "workspace")
     assert len(before) > 100
     result = _export_subprocess(root, limit_bytes=1 << 20)
-    line = assert_refused(result.returncode, result.stderr, "export", "File too large", "previous dataset")
+    line = assert_refused(result.returncode, result.stderr, "export", "000000.npy", "previous dataset", "intact")
+    assert "written only in part" in line or "File too large" in line
     assert "needs about" in line and " MB" in line
     assert snapshot(root / "output") == before
     assert snapshot(root / "workspace") == workspace

@@ -21,6 +21,7 @@ DEFAULT_PEAK_THRESHOLD = pycolmap.FeatureExtractionOptions().sift.peak_threshold
 def extraction_options(max_image_size: int, max_num_features: int,
                        peak_threshold: float = DEFAULT_PEAK_THRESHOLD) -> pycolmap.FeatureExtractionOptions:
     options = pycolmap.FeatureExtractionOptions()
+    options.num_threads = 1  # the database's image ids follow the threads' finishing order otherwise
     options.max_image_size = max_image_size
     options.sift.max_num_features = max_num_features
     options.sift.peak_threshold = peak_threshold
@@ -66,12 +67,26 @@ def extract_camera_group(database: Path, image_root: Path, names: list[str], cam
                               reader_options=reader, extraction_options=options, device=CPU)
 
 
-def match_pairs(database: Path, pairs: list[tuple[str, str]], pairs_file: Path) -> None:
+# COLMAP's RANSAC seeds itself from the clock unless given a seed (random_seed -1): two runs then verify
+# the same pairs with other inliers, and everything after differs. Every verification here is seeded.
+RANSAC_SEED = 0
+
+
+def verification_options(seed: int = RANSAC_SEED) -> pycolmap.TwoViewGeometryOptions:
+    """Two-view geometric verification with a seeded RANSAC (each pair seeds its own sampler, so the
+    result does not depend on which thread verifies which pair)."""
+    options = pycolmap.TwoViewGeometryOptions()
+    options.ransac.random_seed = seed
+    return options
+
+
+def match_pairs(database: Path, pairs: list[tuple[str, str]], pairs_file: Path, seed: int = RANSAC_SEED) -> None:
     """Match and verify exactly these image pairs (names as in the database)."""
     pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
     options = pycolmap.ImportedPairingOptions()
     options.match_list_path = str(pairs_file)
-    pycolmap.match_image_pairs(database, pairing_options=options, device=CPU)
+    pycolmap.match_image_pairs(database, pairing_options=options, verification_options=verification_options(seed),
+                               device=CPU)
 
 
 def cam_from_world(image: pycolmap.Image) -> np.ndarray:

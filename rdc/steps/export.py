@@ -82,7 +82,8 @@ def save_npy(path: Path, array: np.ndarray) -> None:
     try:
         np.save(path, array)
     except OSError as exc:
-        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+        reason = exc.strerror or f"written only in part ({exc}): the disk is full or a file-size limit was hit"
+        raise OSError(exc.errno, reason, str(path)) from None
 
 
 def read_measured(path: Path) -> np.ndarray | None:

@@ -17,7 +17,8 @@ from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
 from rdc.io.cameras import intrinsics_fixed
-from rdc.io.colmap import CPU, choose_peak_threshold, extract_camera_group, extraction_options, match_pairs, write_model
+from rdc.io.colmap import (CPU, choose_peak_threshold, extract_camera_group, extraction_options, match_pairs,
+                           verification_options, write_model)
 from rdc.io.metadata import read_tables, sampled_videos_digest
 from rdc.progress import sqlite_rows
 from rdc.step import Context, Step
@@ -74,20 +75,22 @@ def match(ctx: Context, database: Path, frames: pd.DataFrame, out: Path) -> str:
     matcher = choose_matcher(section, frames)
     log.info(f"matching {len(frames)} images ({matcher})")
     if matcher == "exhaustive":
-        pycolmap.match_exhaustive(database, device=CPU)
+        pycolmap.match_exhaustive(database, verification_options=verification_options(section["seed"]), device=CPU)
     elif matcher == "sequential":
         options = pycolmap.SequentialPairingOptions()
         options.overlap = section["sequential_overlap"]
-        pycolmap.match_sequential(database, pairing_options=options, device=CPU)
+        pycolmap.match_sequential(database, pairing_options=options,
+                                  verification_options=verification_options(section["seed"]), device=CPU)
     elif matcher == "spatial":
         pairs = spatial_pairs(frames, section["spatial_neighbors"], section["sequential_overlap"])
-        match_pairs(database, pairs, out / "pairs.txt")
+        match_pairs(database, pairs, out / "pairs.txt", section["seed"])
     elif matcher == "vocab_tree":
         if not section["vocab_tree_path"] or not Path(section["vocab_tree_path"]).is_file():
             raise UserError("sfm.vocab_tree_path: give the vocabulary tree file for matcher vocab_tree")
         options = pycolmap.VocabTreePairingOptions()
         options.vocab_tree_path = section["vocab_tree_path"]
-        pycolmap.match_vocabtree(database, pairing_options=options, device=CPU)
+        pycolmap.match_vocabtree(database, pairing_options=options,
+                                 verification_options=verification_options(section["seed"]), device=CPU)
     return matcher
 
 
@@ -100,10 +103,13 @@ def map_images(ctx: Context, database: Path, fixed_camera_ids: set[int], out: Pa
     remove_path(models_dir)
     models_dir.mkdir()
     if section["mapper"] == "global":
-        return pycolmap.global_mapping(database, ctx.workspace.root, models_dir)
+        options = pycolmap.GlobalPipelineOptions()
+        options.random_seed, options.num_threads = section["seed"], 1  # reproducible, as below
+        return pycolmap.global_mapping(database, ctx.workspace.root, models_dir, options)
     options = pycolmap.IncrementalPipelineOptions()
     options.min_model_size = min(section["min_model_size"], 3)
     options.random_seed = section["seed"]
+    options.num_threads = 1  # Ceres sums under locks in thread order: one thread gives the same model every run
     if fixed_camera_ids:
         options.constant_cameras = set(fixed_camera_ids)  # pycolmap 4 takes a set, not a list
     if relaxed:
@@ -125,6 +131,7 @@ def final_bundle_adjustment(reconstruction: pycolmap.Reconstruction, fixed_camer
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_principal_point = refine_principal_point
     options.print_summary = False
+    options.ceres.solver_options.num_threads = 1  # reproducible (see map_images)
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in reconstruction.reg_image_ids():
         config.add_image(image_id)

@@ -1,0 +1,82 @@
+"""Reproducible runs: the same input and config give byte-identical outputs.
+
+Two clean runs of the small synthetic scene, in the same folder (paths are part of some files: a video's
+source.txt, the photos' links), every file of the workspace and of the dataset compared byte for byte.
+Left out: what records the run rather than its result (the manifests' run ids and times, the log, the
+HTML report that shows them, the units' cache keys, the timings in reports); an SQLite database is
+compared by its rows.
+"""
+
+import hashlib
+import json
+import shutil
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+NOT_RESULTS = (".rdc/", "logs/", "report.html")
+CACHE_KEYS = ".unit_key"  # digests of what a unit was made from, file times included: bookkeeping
+
+
+def _without_durations(value):
+    """A report's content without its timings (keys ending in _s: seconds this run took)."""
+    if isinstance(value, dict):
+        return {k: _without_durations(v) for k, v in value.items() if not k.endswith("_s")}
+    if isinstance(value, list):
+        return [_without_durations(v) for v in value]
+    return value
+
+
+def _content(path: Path) -> bytes:
+    """What to compare of a file: its bytes; a JSON report without timings; an SQLite database's rows
+    (its pages follow the order in which threads inserted them)."""
+    if path.suffix == ".json":
+        return json.dumps(_without_durations(json.loads(path.read_text())), sort_keys=True).encode()
+    if path.suffix == ".db":
+        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+            tables = [name for (name,) in db.execute("select name from sqlite_master where type='table' order by name")]
+            return repr({t: sorted(map(repr, db.execute(f"select * from {t}"))) for t in tables}).encode()
+    return path.read_bytes()
+
+
+def _files(root: Path) -> dict[str, str]:
+    """{relative name: content digest} of every result file under `root`."""
+    out = {}
+    for path in sorted(root.rglob("*")):
+        rel = path.relative_to(root).as_posix()
+        if path.is_file() and not rel.startswith(NOT_RESULTS) and path.name != CACHE_KEYS:
+            out[rel] = hashlib.sha256(_content(path)).hexdigest()
+    return out
+
+
+def _run(scene: Path) -> float:
+    started = time.time()
+    result = subprocess.run([sys.executable, "-m", "rdc.cli", "run", "--config", str(scene / "scene.yaml")],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return time.time() - started
+
+
+@pytest.mark.slow
+def test_two_runs_give_byte_identical_outputs(synth_small, tmp_path, capsys):
+    scene = tmp_path / "scene"
+    shutil.copytree(synth_small / "input", scene / "input")
+    shutil.copy(synth_small / "scene.yaml", scene / "scene.yaml")
+    first_s = _run(scene)
+    first = {"workspace": _files(scene / "workspace"), "output": _files(scene / "output")}
+    shutil.rmtree(scene / "workspace")
+    shutil.rmtree(scene / "output")
+    second_s = _run(scene)
+    second = {"workspace": _files(scene / "workspace"), "output": _files(scene / "output")}
+    with capsys.disabled():
+        print(f"\ntwo runs of the small scene: {first_s:.0f} s and {second_s:.0f} s, "
+              f"{sum(len(f) for f in first.values())} files compared")
+    differing = {folder: [name for name in first[folder] if first[folder][name] != second[folder].get(name)]
+                 for folder in first}
+    assert differing == {"workspace": [], "output": []}
+    assert {f: sorted(first[f]) for f in first} == {f: sorted(second[f]) for f in second}
+    assert len(first["output"]) > 100
