@@ -1,6 +1,7 @@
 """An rdc input folder from the real RGB-D frames of ../shared/data/icl-nuim-5 (see its README).
 
-Some frames' sensor depth is fused into the "scan" (a coloured PLY, as an RGB-D scanner would give);
+Some frames' sensor depth is fused into the "scan" (a coloured PLY, as an RGB-D scanner would give,
+with the camera centre each point was seen from as its sensor position);
 all five colour images are the photos, with their known intrinsics in camera.yaml; there is no GPS.
 The distributed poses disagree with the images by 0.4-1.4 deg (rendering one frame's depth at
 another's pose is 3-12 px off its photo), so each frame's pose is first refined by coloured ICP of
@@ -71,8 +72,9 @@ def _refine(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud) ->
     return correction
 
 
-def build_icl_scene(data: Path, out: Path, scan_frames=(1, 2, 3)) -> dict:
-    """Writes out/input (Pictures/room + camera.yaml, Lidar/scan.ply) and out/scene.yaml; returns
+def build_icl_scene(data: Path, out: Path, scan_frames=(1, 2, 3), density: str = "dense") -> dict:
+    """Writes out/input (Pictures/room + camera.yaml, Lidar/scan.ply with each point's sensor
+    position) and out/scene.yaml; returns
     {'world_from_cam': {frame: 4x4 in the scan's frame}, 'scan_frames', 'test_frames'}."""
     data, out = Path(data), Path(out)
     pictures, lidar = out / "input" / "Pictures" / "room", out / "input" / "Lidar"
@@ -94,13 +96,16 @@ def build_icl_scene(data: Path, out: Path, scan_frames=(1, 2, 3)) -> dict:
     xyz = np.concatenate([p @ world_from_cam[f][:3, :3].T + world_from_cam[f][:3, 3]
                           for f, (p, _) in camera_points.items() if f in scan_frames])
     rgb = np.concatenate([c for f, (_, c) in camera_points.items() if f in scan_frames])
-    write_ply(lidar / "scan.ply", xyz, rgb)
+    # the sensor's lines of sight: every point was seen from its frame's camera centre
+    sensor = np.concatenate([np.broadcast_to(world_from_cam[f][:3, 3], p.shape)
+                             for f, (p, _) in camera_points.items() if f in scan_frames]).astype(np.float32)
+    write_ply(lidar / "scan.ply", xyz, rgb, sensor_x=sensor[:, 0], sensor_y=sensor[:, 1], sensor_z=sensor[:, 2])
     for frame in frames:
         (pictures / f"{frame}.png").write_bytes((data / "color" / f"{frame}.png").read_bytes())
     camera = {"model": "PINHOLE", "width": 640, "height": 480, "params": [FX, FY, CX + 0.5, CY + 0.5]}
     (pictures / "camera.yaml").write_text(yaml.safe_dump(camera, sort_keys=False))
     config = {"input": "input", "workspace": "workspace", "output": "output", "crs": "EPSG:2154",
-              "sample_frames": {"total_frames": len(frames)}}
+              "sample_frames": {"total_frames": len(frames)}, "render_depth": {"density": density}}
     (out / "scene.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     return {"world_from_cam": world_from_cam, "scan_frames": tuple(scan_frames),
             "test_frames": tuple(f for f in frames if f not in scan_frames)}

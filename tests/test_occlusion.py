@@ -138,3 +138,43 @@ def test_graph_cut_closes_a_seen_box_and_keeps_free_space_free():
     assert occupancy(inner).mean() > 0.99
     assert occupancy(outer).mean() < 0.01
     assert report["rays_lost"] == 0
+
+
+def test_dense_ground_truth_from_the_pipelines_mesh_at_the_true_poses(synth_small, synth_small_rendered, capsys):
+    """Dense ground truth (the occlusion surface where scan points support it) from the pipeline's
+    own cloud and mesh, at the true poses: issue 14's >= 60 % of the pixels that see a surface,
+    >= 99 % of them within 1 %, ghosts < 0.2 %; the measured pixels keep their sparse accuracy."""
+    from rdc.io.pointcloud import read_point_cloud
+    from rdc.steps.render_depth import FrameRenderer
+
+    ws = Path(synth_small_rendered["workspace"])
+    offset = _local_offset(synth_small, ws)
+    meshes = [o3d.io.read_triangle_mesh(str(ws / "occlusion" / name)) for name in ("mesh.ply", "splats.ply")]
+    renderer = FrameRenderer(read_point_cloud(ws / "lidar" / "cloud.ply").xyz, meshes, 0.01, dense_support=2.0)
+    totals = {"surface": 0, "gt": 0, "within": 0, "ghost": 0, "measured": 0, "measured_within": 0}
+    for sequence in ("dslr", "flight_orbit", "flight_pass"):
+        seq = synth_small / "truth" / sequence
+        names = (seq / "frames.txt").read_text().split()
+        camera = read_camera_yaml(seq / "camera.yaml")
+        for index, pose in list(enumerate(read_poses_txt(seq / "cam_from_world.txt")))[::8]:
+            local_pose = np.hstack([pose[:, :3], (pose[:, 3] - pose[:, :3] @ offset)[:, None]])
+            occlusion = renderer.occlusion(camera, local_pose)
+            depth, measured = renderer.dense_ground_truth(camera, local_pose, occlusion)
+            true_m = np.load(seq / f"{names[index]}.npy")
+            both = np.isfinite(depth) & np.isfinite(true_m)
+            relative = (depth[both] - true_m[both]) / true_m[both]
+            totals["surface"] += int(np.isfinite(true_m).sum())
+            totals["gt"] += int(both.sum())
+            totals["within"] += int((np.abs(relative) <= 0.01).sum())
+            totals["ghost"] += int((relative > 0.05).sum())
+            on_measured = measured[both]
+            totals["measured"] += int(on_measured.sum())
+            totals["measured_within"] += int((np.abs(relative[on_measured]) <= 0.01).sum())
+    coverage, within = totals["gt"] / totals["surface"], totals["within"] / totals["gt"]
+    ghosts, measured_within = totals["ghost"] / totals["gt"], totals["measured_within"] / totals["measured"]
+    with capsys.disabled():
+        print(f"\ndense GT at the true poses: on {coverage:.1%} of the pixels that see a surface "
+              f"({totals['measured'] / totals['surface']:.1%} measured), {within:.3%} within 1 %, ghosts "
+              f"{ghosts:.3%}; measured pixels {measured_within:.3%} within 1 %")
+    assert coverage >= 0.60 and within >= 0.99 and ghosts < 0.002
+    assert measured_within >= 0.995

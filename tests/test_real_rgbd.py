@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -38,15 +39,22 @@ def _frame_figures(produced_m: np.ndarray, sensor_m: np.ndarray) -> dict:
 
 
 def test_ground_truth_of_frames_left_out_of_the_scan_matches_their_sensor_depth(icl_run, capsys):
+    """Dense ground truth (the scene's render_depth.density), and its measured pixels alone (the
+    scan points' own depth, as sparse ground truth would be), against the sensor's depth."""
     root, truth, shared = icl_run
     for frame in truth["test_frames"]:
-        figures = _frame_figures(np.load(root / "output" / "room" / f"{frame}.npy"), sensor_depth_m(shared, frame))
-        with capsys.disabled():
-            print(f"\nicl-nuim frame {frame} (not in the scan): GT on {figures['coverage']:.1%} of the sensor's pixels, "
-                  f"median |GT - sensor| / sensor {figures['median']:.2%}, within 5 % {figures['within_5pct']:.1%}, "
-                  f"ghosts {figures['ghosts']:.2%}")
-        assert figures["median"] <= 0.015 and figures["within_5pct"] >= 0.90 and figures["ghosts"] < 0.005
-        assert figures["coverage"] >= 0.28  # issue 13 asks 30 %: measured 32.6-37.7 %, SfM runs vary a little
+        sensor_m = sensor_depth_m(shared, frame)
+        dense_m = np.load(root / "output" / "room" / f"{frame}.npy")
+        measured = cv2.imread(str(root / "output" / "room" / "measured" / f"{frame}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        for label, produced_m in (("dense", dense_m), ("measured", np.where(measured, dense_m, np.inf))):
+            figures = _frame_figures(produced_m, sensor_m)
+            with capsys.disabled():
+                print(f"\nicl-nuim frame {frame} (not in the scan), {label}: GT on {figures['coverage']:.1%} of the "
+                      f"sensor's pixels, median |GT - sensor| / sensor {figures['median']:.2%}, within 5 % "
+                      f"{figures['within_5pct']:.1%}, ghosts {figures['ghosts']:.2%}")
+            assert figures["median"] <= 0.015 and figures["within_5pct"] >= 0.90 and figures["ghosts"] < 0.005
+            # issue 14 asks 60 % dense; measured: issue 13's 30 % (32.6-37.7 % then; SfM runs vary a little)
+            assert figures["coverage"] >= (0.60 if label == "dense" else 0.28)
 
 
 def _true_similarity(model, world_from_cam: dict, centroid: np.ndarray) -> Sim3:
