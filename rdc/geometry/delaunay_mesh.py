@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 log = logging.getLogger("rdc.delaunay")
+RAY_BATCHES = 20  # the rays walk in this many batches at most, for progress (each batch allocates the caps)
 # numba tries TBB first and warns when the installed one is too old; OpenMP or its own pool serve.
 numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
@@ -232,7 +233,7 @@ def rays_of(points, offsets, image_ids, centers_by_id, max_rays_per_point: int):
 
 def delaunay_graph_cut(points: np.ndarray, ray_point: np.ndarray, ray_end: np.ndarray, resolution_m: float,
                        quality_weight: float = 0.01, behind_m: float | None = None,
-                       unseen_matter_weight: float = 0.0):
+                       unseen_matter_weight: float = 0.0, progress=lambda items, *a, **k: items):
     """Closed surface (vertices, triangles) of the points, from rays points[ray_point] -> ray_end
     (the cameras that see each point); and a report."""
     timings, report = {}, {}
@@ -247,9 +248,14 @@ def delaunay_graph_cut(points: np.ndarray, ray_point: np.ndarray, ray_end: np.nd
     vertex_tets = tetrahedralization.vertex_to_simplex.astype(np.int64)
     behind = behind_m if behind_m is not None else resolution_m
     n_chunks = max(1, min(numba.get_num_threads(), os.cpu_count() or 1, 4))
-    facet_cap, source_cap, sink_cap, lost = _walk_all(
-        points, simplices, neighbors, vertex_tets, np.asarray(ray_point, np.int64),
-        np.ascontiguousarray(ray_end, np.float64), 1e-3 * resolution_m, behind, 1.0, n_chunks, 100_000)
+    ray_point, ray_end = np.asarray(ray_point, np.int64), np.ascontiguousarray(ray_end, np.float64)
+    facet_cap, source_cap, sink_cap, lost = 0.0, 0.0, 0.0, 0
+    batches = np.array_split(np.arange(len(ray_point)), max(1, min(RAY_BATCHES, len(ray_point) // 10_000)))
+    for batch in progress(batches, "occlusion mesh: ray votes", unit="batch"):  # the ray walk is the long part
+        caps = _walk_all(points, simplices, neighbors, vertex_tets, ray_point[batch], ray_end[batch],
+                         1e-3 * resolution_m, behind, 1.0, n_chunks, 100_000)
+        facet_cap, source_cap, sink_cap, lost = (total + part for total, part in zip(
+            (facet_cap, source_cap, sink_cap, lost), caps))
     timings["rays_s"] = time.perf_counter() - start
 
     start = time.perf_counter()

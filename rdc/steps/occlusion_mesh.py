@@ -272,7 +272,8 @@ def mesh_input(ctx: Context, section, resolution):
     return points, offsets, ids, centers, frame_names, sensor
 
 
-def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution, sensor=None):
+def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution, sensor=None,
+                   progress=lambda items, *a, **k: items):
     if len(points) < 100:
         raise UserError(f"only {len(points)} points to mesh (after subsampling at {resolution:.3g} m): "
                         "lower occlusion_mesh.mesh_resolution_m, or check the cloud")
@@ -287,7 +288,8 @@ def graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolu
         ray_end = np.vstack([ray_end, points[unseen] + section["unseen_ray_length"] * resolution * normals[unseen]])
     vertices, triangles, report = delaunay_graph_cut(points, ray_point, ray_end, resolution,
                                                      section["quality_weight"],
-                                                     unseen_matter_weight=section["unseen_matter_weight"])
+                                                     unseen_matter_weight=section["unseen_matter_weight"],
+                                                     progress=progress)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
     return mesh, report
 
@@ -303,7 +305,7 @@ def run(ctx: Context) -> None:
     normals, seen = oriented_normals(points, offsets, ids, centers, resolution, sensor)
     if section["method"] == "delaunay":
         mesh, method_report = graph_cut_mesh(points, offsets, ids, centers, normals, seen, section, resolution,
-                                             sensor)
+                                             sensor, ctx.progress)
     else:
         mesh, depth = poisson_mesh(points, normals, section, resolution)
         method_report = {"poisson_depth": depth}
