@@ -117,7 +117,8 @@ def main() -> None:
             print(f"{count:>9} points, {label}: {result['rays']} rays: {stages}; {result['triangles']} triangles; "
                   f"peak {result['peak_rss_gb']:.2f} GB")
         before, after = results.values()
-        print(f"{count:>9} points, after / before: time {after['delaunay_graph_cut_s'] / before['delaunay_graph_cut_s']:.2f}x, "
+        time_ratio = after["delaunay_graph_cut_s"] / before["delaunay_graph_cut_s"]
+        print(f"{count:>9} points, after / before: time {time_ratio:.2f}x, "
               f"peak memory {after['peak_rss_gb'] / before['peak_rss_gb']:.2f}x")
 
 

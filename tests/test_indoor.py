@@ -89,7 +89,8 @@ def test_indoor_preset_end_to_end(tmp_path, capsys):
     true_dense, true_measured = _true_pose_figures(tmp_path)
     with capsys.disabled():
         print(f"indoor at the true poses: dense {true_dense['within_1pct']:.2%} within 1 %, ghosts "
-              f"{true_dense['ghosts']:.3%}, on {true_dense['coverage']:.1%}; measured {true_measured['within_1pct']:.2%}")
+              f"{true_dense['ghosts']:.3%}, on {true_dense['coverage']:.1%}; measured "
+              f"{true_measured['within_1pct']:.2%}")
     assert true_dense["coverage"] >= 0.60 and true_dense["within_1pct"] >= 0.99 and true_dense["ghosts"] < 0.002
     assert true_measured["within_1pct"] >= 0.995
 

@@ -13,6 +13,10 @@ The cloud is sorted into blocks: a frame only projects the points of the blocks 
 chunks of bounded size. Frames render in `workers` processes; an interrupted run resumes at the
 frames it had not written, and a sequence whose inputs did not change (a video added later) is kept.
 
+With `density: dense`, pixels without a visible point take the occlusion surface's depth where the
+points support it (rdc.geometry.dense_depth), and `depth/<sequence>/measured/<frame>.png` (255: a
+scan point's own depth) says which are measured.
+
 Writes `depth/<sequence>/<frame>.npy` (ground truth, float32) and
 `depth/<sequence>/occlusion/<frame>.npy` (float32), with `confidence` also
 `depth/<sequence>/confidence/<frame>.npz` (`points`: visible cloud points per pixel, uint16;
@@ -21,6 +25,7 @@ Writes `depth/<sequence>/<frame>.npy` (ground truth, float32) and
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import multiprocessing
@@ -281,7 +286,8 @@ def _render_frame(task) -> None:
 def _save_png(target: Path, image: np.ndarray) -> None:
     target.parent.mkdir(exist_ok=True)
     partial = target.with_name(f".{target.stem}.partial.png")
-    cv2.imwrite(str(partial), image)
+    if not cv2.imwrite(str(partial), image):  # False, not an exception, on a full disk
+        raise OSError(errno.EIO, "the image could not be written (disk full?)", str(target))
     os.replace(partial, target)
 
 
@@ -352,8 +358,9 @@ def run(ctx: Context) -> None:
                             "mean_gt_pixel_share": float(np.mean(coverage)) if coverage else 0}
         measured_share = ""
         if section["density"] == "dense":
-            shares = [float(np.mean(cv2.imread(str(out / sequence / "measured" / f"{name}.png"), cv2.IMREAD_GRAYSCALE) > 0))
-                      for name, _, _ in frames]
+            masks = [cv2.imread(str(out / sequence / "measured" / f"{name}.png"), cv2.IMREAD_GRAYSCALE)
+                     for name, _, _ in frames]
+            shares = [float(np.mean(mask > 0)) for mask in masks]
             report[sequence]["mean_measured_pixel_share"] = float(np.mean(shares)) if shares else 0
             measured_share = f" ({report[sequence]['mean_measured_pixel_share']:.1%} measured)"
         log.info(f"{sequence}: {len(frames)} frames, {report[sequence]['mean_gt_pixel_share']:.1%} of pixels with "
