@@ -4,7 +4,7 @@ Two clean runs of the small synthetic scene, in the same folder (paths are part 
 source.txt, the photos' links), every file of the workspace and of the dataset compared byte for byte.
 Left out: what records the run rather than its result (the manifests' run ids and times, the log, the
 HTML report that shows them, the units' cache keys, the timings in reports); an SQLite database is
-compared by its rows.
+compared by its rows, a JSON report's numbers to 12 significant digits (see _report_values).
 """
 
 import hashlib
@@ -22,20 +22,22 @@ NOT_RESULTS = (".rdc/", "logs/", "report.html")
 CACHE_KEYS = ".unit_key"  # digests of what a unit was made from, file times included: bookkeeping
 
 
-def _without_durations(value):
-    """A report's content without its timings (keys ending in _s: seconds this run took)."""
+def _report_values(value):
+    """A report's content without its timings (keys ending in _s: seconds this run took), its numbers to
+    12 significant digits: open3d's ICP sums its residuals over threads, so the rmse it reports varies in
+    the last bit (the registration itself, and all after it, are identical)."""
     if isinstance(value, dict):
-        return {k: _without_durations(v) for k, v in value.items() if not k.endswith("_s")}
+        return {k: _report_values(v) for k, v in value.items() if not k.endswith("_s")}
     if isinstance(value, list):
-        return [_without_durations(v) for v in value]
-    return value
+        return [_report_values(v) for v in value]
+    return float(f"{value:.12g}") if isinstance(value, float) else value
 
 
 def _content(path: Path) -> bytes:
     """What to compare of a file: its bytes; a JSON report without timings; an SQLite database's rows
     (its pages follow the order in which threads inserted them)."""
     if path.suffix == ".json":
-        return json.dumps(_without_durations(json.loads(path.read_text())), sort_keys=True).encode()
+        return json.dumps(_report_values(json.loads(path.read_text())), sort_keys=True).encode()
     if path.suffix == ".db":
         with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
             tables = [name for (name,) in db.execute("select name from sqlite_master where type='table' order by name")]
