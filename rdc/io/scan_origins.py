@@ -75,6 +75,9 @@ def resolve(path: Path, cloud: PointCloud, given) -> tuple[PointCloud, str | Non
     if cloud.sensor is not None and np.isfinite(cloud.sensor).any():
         return cloud, "the file"
     source = None
+    if given is not None and not isinstance(given, (list, tuple, str)):
+        raise UserError(f"prepare_lidar.sensor_positions['{path.name}']: {given!r}: give [x, y, z] or a "
+                        "trajectory file")
     if isinstance(given, (list, tuple)):
         if len(given) != 3:
             raise UserError(f"prepare_lidar.sensor_positions['{path.name}']: give [x, y, z] or a trajectory file")
