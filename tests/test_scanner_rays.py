@@ -151,3 +151,10 @@ def test_a_sensor_position_for_a_file_that_is_not_there_is_one_line(tmp_path):
     assert "Traceback" not in result.stderr and "'tripd.las' is not a cloud" in result.stderr
     assert [line for line in result.stderr.splitlines() if "error" in line] == [result.stderr.strip().splitlines()[-1]]
     assert not (tmp_path / "ws" / "lidar").exists()
+
+
+@pytest.mark.parametrize("given", [[1.0, 2.0], ["a", 1, 2], 5])
+def test_a_config_station_that_is_not_three_numbers_is_one_line(tmp_path, given):
+    write_las(tmp_path / "tripod.las", STATION + _sphere(np.random.default_rng(8)))
+    with pytest.raises(UserError, match=r"sensor_positions\['tripod.las'\].*give \[x, y, z\]"):
+        scan_origins.resolve(tmp_path / "tripod.las", read_point_cloud(tmp_path / "tripod.las"), given)

@@ -79,9 +79,14 @@ def resolve(path: Path, cloud: PointCloud, given) -> tuple[PointCloud, str | Non
         raise UserError(f"prepare_lidar.sensor_positions['{path.name}']: {given!r}: give [x, y, z] or a "
                         "trajectory file")
     if isinstance(given, (list, tuple)):
-        if len(given) != 3:
-            raise UserError(f"prepare_lidar.sensor_positions['{path.name}']: give [x, y, z] or a trajectory file")
-        cloud.sensor = np.broadcast_to(np.asarray(given, np.float64), cloud.xyz.shape).copy()
+        try:
+            station = np.asarray(given, np.float64)
+        except (TypeError, ValueError):
+            station = np.full(0, np.nan)
+        if station.shape != (3,) or not np.isfinite(station).all():
+            raise UserError(f"prepare_lidar.sensor_positions['{path.name}']: {given!r}: give [x, y, z] (numbers, "
+                            "the cloud's CRS) or a trajectory file")
+        cloud.sensor = np.broadcast_to(station, cloud.xyz.shape).copy()
         source = "the config"
     else:
         trajectory = (path.parent / given) if isinstance(given, str) else trajectory_beside(path)
