@@ -92,7 +92,8 @@ def layout_problems(config: dict) -> list[Problem]:
     except UserError as exc:
         return problems + [Problem("input", str(exc))]
     if not videos and not find_groups(source / "Pictures"):
-        problems.append(Problem("input", f"no photo in {source / 'Pictures'} and no video in {source / 'Videos'}"))
+        problems.append(Problem("input", f"no photo in {source / 'Pictures'} and no video in {source / 'Videos'}: "
+                                "only the scan can be prepared", WARNING))
     if clash:
         problems.append(Problem("input", clash))
     return problems

@@ -65,7 +65,7 @@ def snapshot(folder: Path) -> dict:
     out = {}
     for path in sorted(Path(folder).rglob("*")):
         rel = path.relative_to(folder).as_posix()
-        if rel.startswith("logs") or "/logs/" in rel or rel == "report.html":  # rewritten by every run
+        if rel.startswith("logs") or "/logs/" in rel or rel.endswith("report.html"):  # rewritten by every run
             continue
         if path.is_symlink():
             out[rel] = "-> " + os.readlink(path)
