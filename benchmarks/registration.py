@@ -31,7 +31,7 @@ def surface_points(count: int, seed: int):
 
 
 def main() -> None:
-    from rdc.steps.register_lidar import fine_registration
+    from rdc.geometry.scan_registration import fine_registration
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=1_000_000)

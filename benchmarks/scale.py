@@ -109,7 +109,7 @@ def _run_register_lidar(scene: Path, folder: Path) -> dict:
     from rdc.config import SCHEMA
     from rdc.geometry.cloud_ops import to_open3d
     from rdc.geometry.sim3 import Sim3
-    from rdc.steps.register_lidar import fine_registration
+    from rdc.geometry.scan_registration import fine_registration
 
     section = {key: option.default for key, option in SCHEMA["register_lidar"].items()}
     cloud = _cloud(folder)

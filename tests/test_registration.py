@@ -106,7 +106,7 @@ def test_wrong_manual_matrix_is_a_clear_error(synth_small_registered, tmp_path, 
 
 def test_manual_matrix_from_a_meshlab_project(tmp_path):
     from rdc.io.meshlab import write_mlp
-    from rdc.steps.register_lidar import read_manual_matrix
+    from rdc.io.registration_files import read_manual_matrix
 
     matrix = Sim3(1.5, np.eye(3), np.array([1.0, 2.0, 3.0])).matrix()
     write_mlp(tmp_path / "a.mlp", [("cloud", "cloud.ply", np.eye(4)), ("reconstruction", "r.ply", matrix)])
@@ -126,8 +126,10 @@ def test_global_registration_recovers_a_random_similarity(synth_small, synth_sma
     from rdc.config import SCHEMA
     from rdc.geometry.cloud_ops import to_open3d
     from rdc.io.pointcloud import read_point_cloud
-    from rdc.steps.register_lidar import (camera_ups, choose, global_registration, image_options, load_photos,
-                                          model_points, refine, scan_appearance)
+    from rdc.geometry.global_search import camera_ups, global_registration
+    from rdc.geometry.scan_registration import choose, refine
+    from rdc.io.registration_files import load_photos, model_points, scan_appearance
+    from rdc.steps.register_lidar import image_options
 
     ws = Path(synth_small_registered["workspace"])
     rng = np.random.default_rng(seed)
