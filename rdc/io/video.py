@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Callable, Iterable
 
 import cv2
+import numpy as np
 
 from rdc.errors import UserError
 
@@ -25,17 +27,27 @@ def _open(path: Path) -> cv2.VideoCapture:
 
 
 def probe(path: Path) -> dict:
-    """fps, width, height and the number of frames really decodable (counted, not the header's)."""
+    """fps, width, height, the number of frames really decodable (counted, not the header's), and
+    `constant_rate`: whether every frame's timestamp is its index / fps (to half a frame), the condition
+    for a seek by frame index to land on the frame a decoding from the start would give."""
     capture = _open(path)
     fps = capture.get(cv2.CAP_PROP_FPS) or 0.0
     width, height = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
-    count = 0
+    times_ms = []
     while capture.grab():
-        count += 1
+        times_ms.append(capture.get(cv2.CAP_PROP_POS_MSEC))
     capture.release()
-    if count == 0:
+    if not times_ms:
         raise UserError(f"{path}: no decodable frame; re-encode it, e.g. ffmpeg -i in.ext -c:v libx264 out.mp4")
-    return {"fps": float(fps) if fps > 0 else 30.0, "width": width, "height": height, "frames": count}
+    fps = float(fps) if fps > 0 else 30.0
+    return {"fps": fps, "width": width, "height": height, "frames": len(times_ms),
+            "constant_rate": constant_rate(np.asarray(times_ms), fps)}
+
+
+def constant_rate(times_ms: np.ndarray, fps: float) -> bool:
+    """Whether frame i's timestamp is times_ms[0] + i * 1000 / fps within half a frame, every frame."""
+    expected = times_ms[0] + np.arange(len(times_ms)) * 1000.0 / fps
+    return bool(np.all(np.abs(times_ms - expected) < 500.0 / fps))
 
 
 def extract_frames(path: Path, out_dir: Path, indices: Iterable[int] | None = None, quality: int = 95,
@@ -85,10 +97,15 @@ class VideoWriter:
 
 
 class SequentialFrameReader:
-    """Frames of a video by index, for indices that never go backwards (one decode pass)."""
+    """Frames of a video by index, for indices that never go backwards (one decode pass). With `seek`
+    (a constant-rate video: probe's `constant_rate`), the first read and any jump of more than
+    SEEK_MIN_FRAMES seek to the frame (OpenCV decodes from the keyframe before it) instead of decoding
+    every frame from the start: a chunk of a long video costs its own frames, not all before it."""
 
-    def __init__(self, path: Path):
-        self.path = path
+    SEEK_MIN_FRAMES = 48  # below this a jump is decoded through: a seek decodes from a keyframe anyway
+
+    def __init__(self, path: Path, seek: bool = False):
+        self.path, self.seek = path, seek
         self._capture = _open(path)
         self._next = 0
 
@@ -96,6 +113,8 @@ class SequentialFrameReader:
         if index < self._next:
             self._capture.release()
             self._capture, self._next = _open(self.path), 0
+        if self.seek and index - self._next > self.SEEK_MIN_FRAMES:
+            self._seek(index)
         while self._next < index:
             if not self._capture.grab():
                 return None
@@ -104,5 +123,30 @@ class SequentialFrameReader:
         self._next += 1
         return frame if ok else None
 
+    def _seek(self, index: int) -> None:
+        """Position at `index`; where OpenCV lands elsewhere, back to the start (decoded through)."""
+        if self._capture.set(cv2.CAP_PROP_POS_FRAMES, index) and \
+                int(round(self._capture.get(cv2.CAP_PROP_POS_FRAMES))) == index:
+            self._next = index
+            return
+        self._capture.release()
+        self._capture, self._next = _open(self.path), 0
+
     def close(self) -> None:
         self._capture.release()
+
+
+DECODING_FILE = "decoding.json"  # beside a video's frames: {"constant_rate": bool} from probe
+
+
+def write_decoding(video_dir: Path, info: dict) -> None:
+    """Record how the video's frames may be decoded later (save_space): what open_frames reads."""
+    (video_dir / DECODING_FILE).write_text(json.dumps({"constant_rate": bool(info["constant_rate"])}) + "\n")
+
+
+def open_frames(video_dir: Path) -> SequentialFrameReader:
+    """The reader of a prepared video (videos/<stem>/: source.txt, decoding.json): seeking when the video
+    is constant-rate, decoding from the start otherwise (a folder prepared before decoding.json too)."""
+    info = video_dir / DECODING_FILE
+    seek = info.is_file() and bool(json.loads(info.read_text()).get("constant_rate"))
+    return SequentialFrameReader(Path((video_dir / "source.txt").read_text().strip()), seek=seek)

@@ -34,7 +34,7 @@ from rdc.io.cameras import intrinsics_fixed
 from rdc.io.colmap import CPU, cam_from_world, extract_camera_group, extraction_options, match_pairs
 from rdc.io.colmap import poses_only_model, write_model
 from rdc.io.metadata import read_table
-from rdc.io.video import SequentialFrameReader
+from rdc.io.video import open_frames
 from rdc.log import human
 from rdc.progress import progress
 from rdc.executor import Setup, seed_random_generators
@@ -368,7 +368,6 @@ def _cached(cache: OrderedDict, anchor: str, reconstruction, database, size: int
 def _frame_source(ws: Path, table: pd.DataFrame):
     """gray image by (frame, image path): the extracted jpg, else decoded from the video."""
     video_dir = ws / Path(table.image.iloc[0]).parent.parent
-    source = video_dir / "source.txt"
     state = {"reader": None}
 
     def read(frame: int, image_name: str):
@@ -376,7 +375,7 @@ def _frame_source(ws: Path, table: pd.DataFrame):
         if path.is_file():
             return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if state["reader"] is None:
-            state["reader"] = SequentialFrameReader(Path(source.read_text().strip()))
+            state["reader"] = open_frames(video_dir)  # from a seek to the chunk's first frame
         image = state["reader"].read(frame)
         return None if image is None else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 

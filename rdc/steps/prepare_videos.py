@@ -1,7 +1,8 @@
 """prepare_videos: frames and a per-frame metadata table for every video in Videos/.
 
 Writes `videos/<stem>/`: frames/<000123>.jpg (all frames, or the low-fps ones with save_space),
-metadata.csv (rdc.io.metadata.COLUMNS), source.txt (the video's path), lowfps.txt and chunks/chunk_NNN.txt (frame names).
+metadata.csv (rdc.io.metadata.COLUMNS), source.txt (the video's path), decoding.json (constant frame rate:
+seekable), lowfps.txt and chunks/chunk_NNN.txt (frame names).
 Videos in Videos/no_groundtruth/ help the mapping but get no ground truth.
 """
 
@@ -17,7 +18,7 @@ from rdc.config import section_hash
 from rdc.io.cameras import known_camera_columns
 from rdc.io.metadata import read_user_metadata, write_table
 from rdc.io.layout import check_unique_sequences, find_videos
-from rdc.io.video import VIDEO_SUFFIXES, extract_frames, frame_name, probe
+from rdc.io.video import VIDEO_SUFFIXES, extract_frames, frame_name, probe, write_decoding
 from rdc.step import Context, Step, unit_key
 from rdc.workspace import digest
 
@@ -87,6 +88,7 @@ def run(ctx: Context) -> None:
         bar.close()
         write_table(video_dir / "metadata.csv", table)
         (video_dir / "source.txt").write_text(str(video.resolve()) + "\n")
+        write_decoding(video_dir, info)  # a constant-rate video's frames are read later from a seek
         (video_dir / "lowfps.txt").write_text("\n".join(table.loc[table.lowfps, "name"]) + "\n")
         ctx.mark("videos", video.stem, key)
         (video_dir / "chunks").mkdir()
