@@ -10,7 +10,8 @@ The run's last words: a warning when dataset.yaml's units are not metres.
 
 Writes `<output>/test_files.txt` (`<sequence>/<frame>.jpg` per line) and `<output>/fpv.txt`
 (`<sequence>/<frame>.jpg x_px y_px`), the inputs of `rdc eval --list --fpv`; and the workspace's
-`eval_subset/` (the same two files and report.json).
+`eval_subset/` (the same two files and report.json). The two lists reach the output only once both
+are complete (staged, then swapped in by renames): a failure leaves the previous ones.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from rdc.io.dataset_yaml import read_dataset_yaml
 from rdc.io.poses import read_poses_txt
 from rdc.step import Context, Step
 from rdc.units import GUIDE, METRES
+from rdc.workspace import StagedFolder
 
 log = logging.getLogger("rdc.eval_subset")
 
@@ -130,14 +132,25 @@ def run(ctx: Context) -> None:
         report["reason"] = why_none(report)
     report["total"] = len(frames)
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    output.mkdir(parents=True, exist_ok=True)
-    for name in ("test_files.txt", "fpv.txt"):
-        shutil.copy(out / name, output / name)
+    publish(out, output, OUTPUT_LISTS)
     ctx.report.update({"frames": len(frames)})
     if not len(frames):
         log.warning(f"no evaluation frame: {report['reason']} (eval_subset/report.json)")
     log.info(f"{len(frames)} evaluation frames ({len(with_fpv)} with a flight-path vector) in {output / 'test_files.txt'}")
     warn_units(ctx.read("export"), output)
+
+
+OUTPUT_LISTS = ("test_files.txt", "fpv.txt")
+
+
+def publish(staged: Path, output: Path, names: tuple[str, ...]) -> None:
+    """The lists into the dataset folder the user keeps, all or none: copied into a stage beside them
+    (rdc.workspace.StagedFolder), then swapped in by renames once every copy is complete; a failure
+    before leaves the previous lists as they were."""
+    output.mkdir(parents=True, exist_ok=True)
+    with StagedFolder(output) as stage:
+        for name in names:
+            shutil.copyfile(staged / name, stage / name)
 
 
 def warn_units(export_dir: Path, output: Path) -> None:
