@@ -23,6 +23,23 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
         return f"{text} (default: %(default)s)"
 
 
+class _TopParser(argparse.ArgumentParser):
+    """`rdc stauts`: one line naming the closest command; any other error of the command line: one line."""
+
+    def _check_value(self, action, value):
+        if isinstance(action, argparse._SubParsersAction) and value not in action.choices:
+            import difflib
+
+            close = difflib.get_close_matches(value, list(action.choices), n=1)
+            hint = f"did you mean {close[0]}? " if close else ""
+            raise argparse.ArgumentError(None, f"unknown command {value!r}; {hint}`rdc --help` lists them")
+        super()._check_value(action, value)
+
+    def error(self, message: str):
+        hint = "" if "--help" in message else " (`rdc --help` shows the usage)"
+        self.exit(2, f"{self.prog}: error: {message}{hint}\n")
+
+
 class _Parser(argparse.ArgumentParser):
     """An epilog may be a function (the step list imports every step: only when help is shown)."""
 
@@ -49,43 +66,61 @@ def _log_file(args) -> Path | None:
     if args.log:
         return Path(args.log)
     if args.command in ("run", "check"):
-        from rdc.config import load_config
-
-        return default_log_path(load_config(args.config)["workspace"])
+        return default_log_path(args.loaded_config["workspace"])
     if args.command in ("demo", "synth", "eval"):
         return default_log_path(args.out)
     return None
 
 
-def _cmd_run(args) -> int:
+def _prepare_run(args) -> None:
+    """What can stop a run before it starts, said before anything is imported, checked or written:
+    the step names, the options that do not go together, the config and its paths."""
     from rdc.config import load_config
-    from rdc.log import log_file_path
-    from rdc.pipeline import Pipeline
-    from rdc.preflight import preflight
+    from rdc.steps.catalog import check_step_name
     from rdc.validate import check_config
 
+    for name, option in ((args.only, "--only"), (args.start, "--from"), (args.until, "--until")):
+        check_step_name(name, option)
+    if args.only and args.until:
+        raise UserError(f"--only {args.only} runs that step alone: --until {args.until} cannot go with it "
+                        "(--from STEP --until STEP runs a range)")
     config = load_config(args.config)
     if args.executor:
         from rdc.executor import executor_option
 
         config["executor"] = {**config["executor"], **executor_option(args.executor)}
-    if args.only and args.until:
-        raise UserError(f"--only {args.only} runs that step alone: --until {args.until} cannot go with it "
-                        "(--from STEP --until STEP runs a range)")
     check_config(config)
-    if not args.no_check:
-        preflight(config, quiet=True)
+    args.loaded_config = config
+
+
+def _cmd_run(args) -> int:
+    from rdc.pipeline import Pipeline
+    from rdc.preflight import preflight
+
+    config = args.loaded_config
+    estimate = {} if args.no_check else preflight(config, quiet=True).estimate
     pipeline = Pipeline(config)
     if config["executor"]["kind"] == "dask":
         pipeline.executor  # a scheduler that does not answer is an error now, not after the first steps
     try:
-        ran = pipeline.run(only=args.only, start=args.start, until=args.until, force=args.force)
+        pipeline.run(only=args.only, start=args.start, until=args.until, force=args.force,
+                     estimate=estimate.get("steps_s"))
     finally:
         pipeline.close()  # a stopped run too: the page shows what ran, and a rejected registration's report
         page = _write_report(Path(config["workspace"]))
-    print(f"ran {len(ran)} step(s): {', '.join(ran) or 'nothing to do'}")
-    print(f"report: {page}; log: {log_file_path()}")
+    _print_run_summary(pipeline, page)
     return 0
+
+
+def _print_run_summary(pipeline, page: Path | None) -> None:
+    from rdc.log import log_file_path, text_table
+
+    ran = [name for name, outcome, _ in pipeline.outcomes if outcome == "ran"]
+    print(f"ran {len(ran)} step(s): {', '.join(ran) or 'nothing to do'}")
+    rows = [("step", "result", "time")] + [(name, outcome, wall) for name, outcome, wall in pipeline.outcomes]
+    print(text_table(rows))
+    print(text_table([("report", str(page) if page else "not written (see the log)"),
+                      ("log", str(log_file_path() or "none"))]))
 
 
 def _write_report(workspace: Path, eval_dirs: list[Path] | None = None) -> Path | None:
@@ -100,11 +135,21 @@ def _write_report(workspace: Path, eval_dirs: list[Path] | None = None) -> Path 
         return None
 
 
-def _cmd_check(args) -> int:
+def _prepare_check(args) -> None:
+    """A config that does not load, or an input folder that is not there: one line, nothing written."""
     from rdc.config import load_config
+
+    config = load_config(args.config)
+    if not Path(config["input"]).is_dir():
+        raise UserError(f"input: {config['input']} not found (the folder `input:` of {args.config} names); "
+                        "nothing to check")
+    args.loaded_config = config
+
+
+def _cmd_check(args) -> int:
     from rdc.preflight import preflight
 
-    report = preflight(load_config(args.config))
+    report = preflight(args.loaded_config)
     print(report.text())
     return 0 if report.ok else 2
 
@@ -131,8 +176,9 @@ def _cmd_report(args) -> int:
 def _cmd_status(args) -> int:
     from rdc.config import load_config
     from rdc.pipeline import Pipeline
+    from rdc.steps.catalog import light_steps
 
-    pipeline = Pipeline(load_config(args.config))
+    pipeline = Pipeline(load_config(args.config), light_steps())
     states = pipeline.states()
     if not states:
         print("no steps")
@@ -144,9 +190,9 @@ def _cmd_status(args) -> int:
 
 
 def _cmd_steps(args) -> int:
-    from rdc.pipeline import default_steps
+    from rdc.steps.catalog import light_steps
 
-    steps = default_steps()
+    steps = light_steps()
     width = max((len(s.name) for s in steps), default=0)
     for i, step in enumerate(steps, 1):
         print(f"{i:2d}. {step.name:<{width}}  {step.doc}")
@@ -293,9 +339,9 @@ def _version() -> str:
 
 
 def _run_epilog() -> str:
-    from rdc.pipeline import default_steps
+    from rdc.steps.catalog import light_steps
 
-    steps = default_steps()
+    steps = light_steps()
     width = max(len(s.name) for s in steps)
     lines = [f"  {i:2d}. {s.name:<{width}}  {s.doc}" for i, s in enumerate(steps, 1)]
     return ("steps, in order (STEP for --only, --from, --until):\n" + "\n".join(lines) +
@@ -304,7 +350,7 @@ def _run_epilog() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _TopParser(
         prog="rdc", description="Rigid Depth Constructor: depth and odometry ground truth for your scene.",
         formatter_class=_HelpFormatter, epilog=TOP_EXAMPLES)
     _add_common(parser, top=True)
@@ -324,13 +370,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--executor", metavar="WHERE", help="where per-unit work runs: local, dask (a LocalCluster "
                      "on this machine) or a Dask scheduler's address tcp://host:8786 (overrides the config's "
                      "executor section; docs/guide.md, 'Running on a cluster')")
-    run.set_defaults(func=_cmd_run)
+    run.set_defaults(func=_cmd_run, prepare=_prepare_run)
 
     check = sub.add_parser("check", help="pre-flight: inputs, clouds, GPS, and the disk, memory and time to expect",
                            epilog="example:\n  rdc check --config scene.yaml")
     _add_common(check)
     check.add_argument("--config", required=True, help="scene YAML file")
-    check.set_defaults(func=_cmd_check)
+    check.set_defaults(func=_cmd_check, prepare=_prepare_check)
 
     metadata = sub.add_parser("metadata", help="build a video's <stem>_metadata.csv from drone or phone telemetry",
                               epilog=METADATA_EXAMPLES)
@@ -452,6 +498,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose, None)
     try:
+        if getattr(args, "prepare", None):
+            args.prepare(args)  # a run that cannot start stops here: no log file, no workspace
         log_file = _log_file(args)
         setup_logging(args.verbose, log_file)
         # Native libraries print to fd 1 and 2: into the log (or nowhere), on the terminal with -vv only.

@@ -160,7 +160,6 @@ def _videos(videos: Path) -> list[Path]:
 def video_info(path: Path) -> dict:
     """frames (the container's count), fps, size; its metadata CSV's rows and GPS coverage."""
     import cv2
-    import pandas as pd
 
     capture = cv2.VideoCapture(str(path))
     info = {"name": path.name, "ground_truth": path.parent.name != "no_groundtruth", "frames": int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0),
@@ -170,19 +169,37 @@ def video_info(path: Path) -> dict:
     capture.release()
     csv = path.with_name(f"{path.stem}_metadata.csv")
     if csv.is_file():
-        try:
-            table = pd.read_csv(csv)
-        except Exception:
-            table = None
-        if table is not None:
-            info["metadata"] = len(table)
-            columns = [c for c in (("latitude", "longitude"), ("x", "y")) if all(k in table for k in c)]
-            if columns:
-                located = table[list(columns[0])].notna().all(axis=1)
-                if "location_valid" in table:
-                    located &= table["location_valid"].fillna(0).astype(bool)
-                info["gps_share"] = float(located.mean()) if len(table) else 0.0
+        rows = _csv_rows(csv)
+        if rows is not None:
+            info["metadata"] = len(rows)
+            info["gps_share"] = sum(map(_located, rows)) / len(rows) if rows else 0.0
     return info
+
+
+def _csv_rows(path: Path) -> list[dict] | None:
+    """The rows of a CSV as dicts of strings (the csv module: pandas costs half a second to import)."""
+    import csv
+
+    try:
+        with open(path, newline="") as handle:
+            return list(csv.DictReader(handle))
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return None
+
+
+def _present(text: str | None) -> bool:
+    """A cell pandas would not read as missing (empty, NaN) or false (0, False)."""
+    return text is not None and text.strip().lower() not in ("", "nan", "na", "null", "none", "0", "0.0", "false")
+
+
+def _located(row: dict) -> bool:
+    """A position (latitude and longitude, else x and y), and location_valid where the table has it."""
+    for columns in (("latitude", "longitude"), ("x", "y")):
+        if all(k in row for k in columns):
+            has = all(row[k] is not None and row[k].strip().lower() not in ("", "nan", "na", "null", "none")
+                      for k in columns)
+            return has and ("location_valid" not in row or _present(row["location_valid"]))
+    return False
 
 
 # --- the machine and the estimates ---------------------------------------------------------------
@@ -246,14 +263,18 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
                  min(mesh_points * COST["memory_bytes_per_mesh_point"], mesh_budget))
     cores = os.cpu_count() or 1
     speed = MEASURED_ON_CORES / min(cores, 8)  # the steps use every core, up to a point
-    seconds = speed * (sum(n * mpx for n, mpx in sift) * COST["sfm_s_per_image_mpx"]
-                       + sum(n * _capped_mpx(px, a, sift_side) for n, px, a in videos_px) * COST["localize_s_per_frame_mpx"]
-                       + verified * render_mpx * COST["register_s_per_photo_mpx"]
-                       + frame_px / 1e6 * (COST["render_s_per_frame_mpx"] + export_factor * COST["export_s_per_frame_mpx"])
-                       + video_px / 1e6 * len(strides) * COST["flow_s_per_pair_mpx"]
-                       + mesh_points * COST["mesh_s_per_point"])
+    steps_s = {name: speed * s for name, s in {
+        "sfm": sum(n * mpx for n, mpx in sift) * COST["sfm_s_per_image_mpx"],
+        "localize_videos": sum(n * _capped_mpx(px, a, sift_side) for n, px, a in videos_px) * COST["localize_s_per_frame_mpx"],
+        "register_lidar": verified * render_mpx * COST["register_s_per_photo_mpx"],
+        "occlusion_mesh": mesh_points * COST["mesh_s_per_point"],
+        "render_depth": frame_px / 1e6 * COST["render_s_per_frame_mpx"],
+        "render_flow": video_px / 1e6 * len(strides) * COST["flow_s_per_pair_mpx"],
+        "export": frame_px / 1e6 * export_factor * COST["export_s_per_frame_mpx"]}.items()}
+    seconds = sum(steps_s.values())
     total_memory, available_memory = memory_bytes()
-    return {"disk_gb": disk / GB, "memory_gb": max(memory, 1e9) / GB, "time_s": seconds, "cores": cores,
+    return {"disk_gb": disk / GB, "memory_gb": max(memory, 1e9) / GB, "time_s": seconds, "steps_s": steps_s,
+            "cores": cores,
             "free_gb": free_disk_bytes(Path(config["workspace"])) / GB, "memory_total_gb": total_memory / GB,
             "memory_available_gb": available_memory / GB, "mesh_points": mesh_points, "cloud_points": cloud_points}
 

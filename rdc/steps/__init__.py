@@ -1,21 +1,20 @@
-"""Pipeline steps, one module each, in pipeline order. A step never imports another step."""
+"""Pipeline steps, one module each, in pipeline order. A step never imports another step.
 
-from rdc.steps import (eval_subset, export, filter_trajectories, georegister, localize_videos, occlusion_mesh, prepare_lidar,
-                       prepare_pictures, prepare_videos, register_lidar, render_depth, render_flow, sample_frames, sfm)
+`ALL_STEPS`, every module's `STEP`, imports the step modules and their libraries (pycolmap, open3d,
+scipy...): made on first use, for running. Listing, the status and the validation of step names
+use `rdc.steps.catalog.light_steps()` instead: the same records read from the modules' source.
+"""
 
-ALL_STEPS = [
-    prepare_lidar.STEP,
-    prepare_pictures.STEP,
-    prepare_videos.STEP,
-    sample_frames.STEP,
-    sfm.STEP,
-    georegister.STEP,
-    localize_videos.STEP,
-    filter_trajectories.STEP,
-    register_lidar.STEP,
-    occlusion_mesh.STEP,
-    render_depth.STEP,
-    render_flow.STEP,
-    export.STEP,
-    eval_subset.STEP,
-]
+import importlib
+
+MODULES = ("prepare_lidar", "prepare_pictures", "prepare_videos", "sample_frames", "sfm", "georegister",
+           "localize_videos", "filter_trajectories", "register_lidar", "occlusion_mesh", "render_depth",
+           "render_flow", "export", "eval_subset")
+
+
+def __getattr__(name: str):
+    if name == "ALL_STEPS":
+        steps = [importlib.import_module(f"rdc.steps.{module}").STEP for module in MODULES]
+        globals()["ALL_STEPS"] = steps
+        return steps
+    raise AttributeError(f"module 'rdc.steps' has no attribute {name!r}")

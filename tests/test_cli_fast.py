@@ -1,0 +1,110 @@
+"""The quick commands (issue 27): `rdc steps`, `rdc status`, `rdc run --help` import no heavy library;
+a run that cannot start says why in one line, before the check, and writes nothing. Their timings
+are in benchmarks/cli_startup.py (no timed assert here)."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from one_line import assert_one_line_error
+
+HEAVY = ("pycolmap", "open3d", "cv2", "scipy", "matplotlib", "pandas", "numba", "sklearn", "laspy")
+
+
+def rdc(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "rdc.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+@pytest.fixture
+def scene(tmp_path):
+    """A config whose input holds nothing yet: valid, and quick to check."""
+    (tmp_path / "input").mkdir()
+    config = tmp_path / "scene.yaml"
+    config.write_text("input: input\nworkspace: workspace\noutput: output\ncrs: EPSG:2154\nlidar: none\n")
+    return config
+
+
+def heavy_modules_after(argv: list[str]) -> list[str]:
+    """The heavy libraries loaded once `rdc ARGV` ran in a fresh interpreter."""
+    code = ("import contextlib, io, json, sys\nfrom rdc.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+            f"    main({argv!r})\n"
+            f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout.splitlines()[-1])
+
+
+@pytest.mark.parametrize("argv", [["steps"], ["run", "--help"], ["--help"], ["status", "--config", "SCENE"]])
+def test_quick_commands_import_no_heavy_library(argv, scene):
+    argv = [str(scene) if a == "SCENE" else a for a in argv]
+    assert heavy_modules_after(argv) == []
+
+
+def test_the_light_step_records_are_the_steps_own():
+    from rdc.steps import ALL_STEPS
+    from rdc.steps.catalog import light_steps
+
+    light = light_steps()
+    assert [s.name for s in light] == [s.name for s in ALL_STEPS]
+    for quick, real in zip(light, ALL_STEPS):
+        for f in dataclasses.fields(real):
+            value = getattr(quick, f.name)
+            if f.name == "run":
+                value = value.resolve()
+            elif f.name == "partial_reads":
+                value = tuple((artifact, function.resolve()) for artifact, function in value)
+            assert value == getattr(real, f.name), (real.name, f.name)
+
+
+def test_steps_lists_every_step_in_order():
+    from rdc.steps import MODULES
+
+    result = rdc("steps")
+    assert result.returncode == 0
+    names = [line.split()[1] for line in result.stdout.splitlines()]
+    assert names == list(MODULES)
+
+
+def test_an_unknown_step_is_one_line_with_the_closest_name_before_the_check(scene):
+    for option in ("--only", "--from", "--until"):
+        result = rdc("run", "--config", str(scene), option, "sfn")
+        assert_one_line_error(result, f"{option} sfn: no such step", "did you mean sfm?")
+        assert "check:" not in result.stderr  # the pre-flight check did not run
+    assert not (scene.parent / "workspace").exists()
+
+
+def test_an_unknown_command_names_the_closest():
+    result = rdc("stauts")
+    assert_one_line_error(result, "unknown command 'stauts'", "did you mean status?")
+    assert not result.stdout
+
+
+def test_a_run_that_cannot_start_writes_nothing(tmp_path):
+    config = tmp_path / "scene.yaml"
+    config.write_text("input: missing\nworkspace: workspace\noutput: output\ncrs: EPSG:2154\n")
+    result = rdc("run", "--config", str(config))
+    assert_one_line_error(result, "missing not found")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.yaml"]  # no workspace, no logs/rdc.log
+
+
+def test_check_of_a_missing_input_prints_no_estimate(tmp_path):
+    config = tmp_path / "scene.yaml"
+    config.write_text("input: missing\nworkspace: workspace\noutput: output\ncrs: EPSG:2154\n")
+    result = rdc("check", "--config", str(config))
+    assert_one_line_error(result, "input:", "missing not found")
+    assert "estimate" not in result.stdout + result.stderr and not result.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.yaml"]
+
+
+def test_status_of_a_fresh_workspace(scene):
+    result = rdc("status", "--config", str(scene))
+    assert result.returncode == 0
+    lines = result.stdout.splitlines()
+    assert len(lines) == 14 and all(line.split()[1] == "pending" for line in lines)
+    assert not (Path(scene).parent / "workspace").exists()  # status writes nothing either
