@@ -44,6 +44,45 @@ class _StepFormatter(logging.Formatter):
         return f"[{where}] {level}{message}"
 
 
+class _ConsoleHandler(logging.StreamHandler):
+    """The terminal's handler: while progress bars are drawn (tqdm), a line is written above them
+    (tqdm.write clears the bars, writes the line, draws them again), never glued to a bar."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        tqdm = sys.modules.get("tqdm")  # no bar was ever drawn unless tqdm was imported
+        if tqdm is None or not len(getattr(tqdm.tqdm, "_instances", ())):
+            if tqdm is not None and _is_tty(self.stream):
+                self.stream.write("\r")  # a closed lower bar leaves the cursor mid-line
+            super().emit(record)
+            return
+        try:
+            tqdm.tqdm.write(self.format(record), file=self.stream)
+            self.flush()
+        except RecursionError:
+            raise
+        except Exception:
+            self.handleError(record)
+
+
+def _is_tty(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):
+        return False
+
+
+def text_table(rows: list[tuple], indent: str = "") -> str:
+    """Rows as aligned plain-text columns (two spaces apart)."""
+    rows = [tuple(str(cell) for cell in row) for row in rows]
+    widths = [max(len(row[i]) for row in rows if i < len(row)) for i in range(max(map(len, rows), default=0))]
+    return "\n".join(indent + "  ".join(f"{cell:<{w}}" for cell, w in zip(row, widths)).rstrip() for row in rows)
+
+
+def labelled(names, values, digits: int = 6) -> str:
+    """`fx 499.64, fy 499.64, cx 320, cy 240`: figures with their names (human())."""
+    return ", ".join(f"{name} {human(value, digits)}" for name, value in zip(names, values))
+
+
 def setup_logging(verbosity: int = 0, log_file: str | Path | None = None) -> None:
     """Default: a line per step and its main figures; -v: details; -vv: also native libraries' logs."""
     global _log_file
@@ -54,7 +93,7 @@ def setup_logging(verbosity: int = 0, log_file: str | Path | None = None) -> Non
             handler.close()
     root.setLevel(logging.DEBUG)
     root.propagate = False
-    console = logging.StreamHandler(console_stream())
+    console = _ConsoleHandler(console_stream())
     console.setLevel(logging.INFO if verbosity == 0 else logging.DEBUG)
     console.setFormatter(logging.Formatter("%(message)s") if verbosity == 0 else _StepFormatter("%(message)s"))
     root.addHandler(console)
@@ -65,13 +104,16 @@ def setup_logging(verbosity: int = 0, log_file: str | Path | None = None) -> Non
         handler.setLevel(logging.DEBUG)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         root.addHandler(handler)
-    try:
-        import pycolmap
-
-        # Native INFO lines are wanted where they end up in a file, or on the terminal with -vv.
-        pycolmap.logging.minloglevel = 0 if verbosity >= 2 or log_file else 2
-    except (ImportError, AttributeError):
-        pass
+    # Native INFO lines are wanted where they end up in a file, or on the terminal with -vv. COLMAP's
+    # glog reads GLOG_minloglevel when pycolmap loads: a command that never imports it (rdc steps,
+    # rdc status) does not pay for its import here.
+    level = 0 if verbosity >= 2 or log_file else 2
+    pycolmap = sys.modules.get("pycolmap")
+    if pycolmap is None:
+        os.environ["GLOG_minloglevel"] = str(level)
+    else:
+        with contextlib.suppress(AttributeError):
+            pycolmap.logging.minloglevel = level
 
 
 def _fd_of(stream) -> int | None:

@@ -17,6 +17,7 @@ from rdc.config import section_hash
 from rdc.executor import seed_random_generators
 from rdc.errors import UserError
 from rdc.log import human
+from rdc.progress import RunClock, heartbeat
 from rdc.step import Context, Step
 from rdc.workspace import Workspace, digest, remove_path
 
@@ -63,8 +64,11 @@ class Pipeline:
         for step in self.steps:
             if step.name == name:
                 return step
-        raise UserError(f"unknown step '{name}'; `rdc steps` lists them: "
-                        + ", ".join(s.name for s in self.steps))
+        import difflib
+
+        close = difflib.get_close_matches(name, [s.name for s in self.steps], n=1)
+        raise UserError(f"unknown step '{name}'; {f'did you mean {close[0]}? ' if close else ''}`rdc steps` "
+                        "lists them: " + ", ".join(s.name for s in self.steps))
 
     def producers(self, step: Step) -> dict[str, Step]:
         """For each artifact the step reads, the last earlier step that writes it."""
@@ -158,24 +162,30 @@ class Pipeline:
         return self.steps[first:last + 1]
 
     def run(self, only: str | None = None, start: str | None = None, until: str | None = None,
-            force: bool = False) -> list[str]:
-        """Run the selected steps that are stale or pending (all with `force`, `only` always)."""
+            force: bool = False, estimate: dict | None = None) -> list[str]:
+        """Run the selected steps that are stale or pending (all with `force`, `only` always); `estimate`:
+        rdc check's seconds per step, for the run's time left. `outcomes`: (step, result, time) of each."""
         ran = []
+        self.outcomes = []
         selected = self.select(only, start, until)
+        clock = RunClock([s.name for s in selected], estimate)
         if any(s.name == "georegister" for s in selected) and self.config.get("lidar") == "none" and \
                 self.config.get("scale_reference", {}).get("kind", "none") == "none":
             log.warning("no scan and no scale_reference: the dataset will be in metres only if GPS georegisters "
                         "the model (georegister says so); otherwise in an arbitrary unit (docs/guide.md, "
                         "'Units and scale')")
-        for step in selected:
+        for k, step in enumerate(selected, 1):
+            label = f"[{k}/{len(selected)}] {step.name}"
             state = self.state(step.name)
             if state.state == "done" and not force and not only:
-                log.info(f"{step.name}: done, skipped")
+                log.info(f"{label}: done, skipped")
+                clock.skip(step.name)
+                self.outcomes.append((step.name, "skipped (done)", ""))
                 continue
             self._check_upstream(step)
-            why = state.reason or state.state
-            log.info(f"{step.name}: running ({why})")
-            self.run_step(step)
+            log.info(f"{label}: running{_why(state)}{clock.left_text(step.name)}")
+            manifest = self.run_step(step, label, clock)
+            self.outcomes.append((step.name, "ran", f"{manifest['wall_s']:.1f} s"))
             ran.append(step.name)
         return ran
 
@@ -189,7 +199,7 @@ class Pipeline:
             if up.state == "stale":
                 log.warning(f"{step.name}: upstream {upstream} is stale ({up.reason})")
 
-    def run_step(self, step: Step) -> dict:
+    def run_step(self, step: Step, label: str | None = None, clock: "RunClock | None" = None) -> dict:
         ws = self.workspace
         ws.root.mkdir(parents=True, exist_ok=True)
         ws.clear_tmp(list(step.writes))
@@ -205,7 +215,8 @@ class Pipeline:
         marker.write_text(f"{os.getpid()} {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(started))}")
         seed_random_generators()
         try:
-            step.run(ctx)
+            with heartbeat(label or step.name, clock, step.name):
+                step.run(ctx)
         except BaseException:
             ws.clear_tmp(list(step.writes))  # the previous outputs and manifest stay: a failed rerun changes nothing
             raise
@@ -228,10 +239,21 @@ class Pipeline:
             "report": ctx.report,
         }
         ws.write_manifest(step.name, manifest)
-        log.info(f"{step.name}: done in {manifest['wall_s']:.1f} s")
+        if clock is not None:
+            clock.finished(step.name, manifest["wall_s"])
+        log.info(f"{label or step.name}: done in {manifest['wall_s']:.1f} s")
         if ctx.report:
             log.debug(f"{step.name}: {human(ctx.report)}")
         return manifest
+
+
+def _why(state: StepState) -> str:
+    """` (stale: config changed: sfm)`; nothing for a pending step (running is what it is about to do)."""
+    if state.state == "pending":
+        return ""
+    if state.state == "done":
+        return " (done; forced)"
+    return f" ({state.state}: {state.reason})" if state.reason else f" ({state.state})"
 
 
 def _running_marker(workspace: Workspace, step_name: str) -> Path:

@@ -164,3 +164,98 @@ def sqlite_rows(database, table: str) -> int | None:
         return None
     finally:
         connection.close()
+
+
+# --- the whole run: its time left, and a heartbeat while a step runs ------------------------------
+class RunClock:
+    """Time left in a run: `rdc check`'s estimate of each step (seconds), scaled by how long the
+    finished steps took against their estimates. The scale starts at 1 and is shrunk towards it by
+    PRIOR_S of estimated time, so that one short step does not swing it."""
+
+    PRIOR_S = 60.0
+
+    def __init__(self, names: list[str], estimate: dict | None):
+        self.known = bool(estimate)
+        self.estimate = {name: float((estimate or {}).get(name, 0.0)) for name in names}
+        self.pending = list(names)
+        self.real_s = self.estimated_s = 0.0
+
+    def scale(self) -> float:
+        return (self.real_s + self.PRIOR_S) / (self.estimated_s + self.PRIOR_S)
+
+    def skip(self, name: str) -> None:
+        if name in self.pending:
+            self.pending.remove(name)
+
+    def finished(self, name: str, wall_s: float) -> None:
+        self.skip(name)
+        self.real_s += wall_s
+        self.estimated_s += self.estimate.get(name, 0.0)
+
+    def left_s(self, running: str | None = None, elapsed_s: float = 0.0) -> float | None:
+        """Seconds left in the run, `running` (in pending) having run `elapsed_s` so far."""
+        if not self.known:
+            return None
+        scale = self.scale()
+        left = sum(self.estimate[n] for n in self.pending if n != running) * scale
+        if running in self.pending:
+            left += max(self.estimate[running] * scale - elapsed_s, 0.0)
+        return left
+
+    def left_text(self, running: str | None = None, elapsed_s: float = 0.0) -> str:
+        left = self.left_s(running, elapsed_s)
+        return "" if left is None else f"; the run: about {duration(left)} left"
+
+
+def duration(seconds: float) -> str:
+    """`40 s`, `7 min`, `1.5 h`: an estimate, rounded as one."""
+    if seconds < 90:
+        return f"{max(seconds, 1):.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+HEARTBEAT_AFTER_S = 3.0
+
+
+@contextlib.contextmanager
+def heartbeat(label: str, clock: RunClock | None = None, name: str | None = None):
+    """While a step runs: on a terminal, after HEARTBEAT_AFTER_S, a status line `[9/14] register_lidar:
+    1 min 05 s (the run: about 4 min left)` kept up to date every second, above the step's own bars;
+    elsewhere a DEBUG line every LOG_EVERY_S (the log shows a long step is alive)."""
+    started = time.monotonic()
+    stop = threading.Event()
+    logger = logging.getLogger(f"rdc.{name}" if name else "rdc.progress")
+
+    def text() -> str:
+        elapsed = time.monotonic() - started
+        left = clock.left_text(name, elapsed) if clock is not None else ""
+        return f"{label}: {_elapsed(elapsed)}{left.replace('; the run', ' (the run') + ')' if left else ''}"
+
+    def beat() -> None:
+        bar, last_line = None, started
+        if stop.wait(HEARTBEAT_AFTER_S):
+            return
+        if _on_terminal():
+            from tqdm import tqdm
+
+            columns = _columns()
+            bar = tqdm(total=None, bar_format="{desc}", desc=text(), leave=False, file=console_stream(),
+                       dynamic_ncols=columns is None, ncols=columns, nrows=None if columns is None else 24)
+        while not stop.wait(1.0):
+            if bar is not None:
+                bar.set_description_str(text())
+            elif time.monotonic() - last_line >= LOG_EVERY_S:
+                last_line = time.monotonic()
+                logger.debug(f"still running: {text()}")
+        if bar is not None:
+            bar.close()
+
+    thread = threading.Thread(target=beat, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
