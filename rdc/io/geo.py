@@ -41,3 +41,14 @@ def projected_to_wgs84(xyz: np.ndarray, crs: str) -> np.ndarray:
     xyz = np.asarray(xyz, float)
     lon, lat = _transformer(crs, "EPSG:4326").transform(xyz[:, 0], xyz[:, 1])
     return np.stack([lat, lon, xyz[:, 2]], axis=-1)
+
+
+def north_bearing_deg(lat_deg, lon_deg, crs: str) -> np.ndarray:
+    """The grid bearing of true north (degrees, clockwise from the grid's north, the meridian
+    convergence) at each WGS84 position: a heading from true north plus it is a bearing in `crs`.
+    From the grid direction of a step of 1e-5 degree north; NaN where the position is unknown."""
+    lat, lon = np.broadcast_arrays(np.asarray(lat_deg, float), np.asarray(lon_deg, float))
+    here = wgs84_to_projected(lat, lon, np.zeros(lat.shape), crs)
+    north = wgs84_to_projected(lat + 1e-5, lon, np.zeros(lat.shape), crs)
+    step = north - here
+    return np.degrees(np.arctan2(step[..., 0], step[..., 1]))
