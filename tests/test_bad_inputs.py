@@ -316,6 +316,42 @@ def test_non_numeric_value_in_the_csv(scene, capsys):
     run_refused(capsys, scene, "flight_orbit_metadata.csv", "line 9", "'altitude'", "'abc'", "not a number")
 
 
+def test_missing_values_in_the_csv_are_frames_without_position(scene, capsys):
+    """`nan` (numpy, pandas), `NaN`, `NA` (R) or nothing in latitude / longitude / altitude stopped the
+    run ("'nan' is not a number"): each is a frame without position, which keeps its image."""
+    import json
+
+    import pandas as pd
+
+    markers = {3: "nan", 4: "nan", 5: "NaN", 6: "NA", 7: ""}  # rows 3-7 of 60: a lost GPS fix
+    original = pd.read_csv(scene / VIDEO_CSV)
+    assert len(original) == 60 and original[["latitude", "longitude", "altitude"]].notna().all().all()
+
+    def lose_fix(table):
+        for row, marker in markers.items():
+            table.loc[row, ["latitude", "longitude", "altitude"]] = marker
+    edit_csv(scene, lose_fix)
+    code, err = rdc(capsys, "run", "--config", scene / "scene.yaml", "--until", "prepare_videos")
+    assert code == 0 and "Traceback" not in err, err
+    video = scene / "workspace" / "videos" / "flight_orbit"
+    table = pd.read_csv(video / "metadata.csv")
+    assert len(table) == 60 and len(list((video / "frames").glob("*.jpg"))) == 60
+    without = table[~table.location_valid.astype(bool)]
+    assert without.frame.tolist() == sorted(markers) and without[["x", "y", "z"]].isna().all().all()
+    assert table.drop(index=list(markers))[["x", "y", "z"]].notna().all().all()
+    report = json.loads((scene / "workspace" / ".rdc" / "prepare_videos.json").read_text())["report"]
+    assert report["videos"]["flight_orbit"]["missing_position"] == len(markers)
+    assert report["videos"]["flight_orbit"]["located"] == 60 - len(markers)
+    log = (scene / "workspace" / "logs" / "rdc.log").read_text()
+    assert f"flight_orbit_metadata.csv: {len(markers)} of 60 frames without a position" in log
+
+
+def test_a_word_in_a_position_column_still_stops(scene, capsys):
+    """A missing-value marker is no value; any other word is still a mistake named by line and column."""
+    edit_csv(scene, lambda t: t.__setitem__("latitude", t["latitude"].where(t.index != 4, "none yet")))
+    run_refused(capsys, scene, "flight_orbit_metadata.csv", "line 6", "'latitude'", "'none yet'", "not a number")
+
+
 def test_swapped_timestamps_in_the_csv(scene, capsys):
     """Accepted without a word."""
     def swap(table):

@@ -13,7 +13,8 @@ import numpy as np
 import pandas as pd
 
 from rdc.errors import UserError
-from rdc.io.geo import wgs84_to_projected
+from rdc.geometry.attitude import world_from_cam_wxyz
+from rdc.io.geo import north_bearing_deg, projected_to_wgs84, wgs84_to_projected
 
 log = logging.getLogger("rdc.io.metadata")
 
@@ -25,6 +26,10 @@ COLUMNS = ["sequence", "frame", "name", "image", "time_us", "width", "height", "
 POSITION_PROJECTED = ("x", "y", "z")
 POSITION_WGS84 = ("latitude", "longitude", "altitude")
 ATTITUDE = ("qw", "qx", "qy", "qz")
+# The attitude as drones log it (rdc.geometry.attitude; degrees), turned into ATTITUDE here; roll
+# optional (0). ATTITUDE wins when a CSV has both.
+ATTITUDE_ANGLES = ("yaw_deg", "pitch_deg")
+ROLL = "roll_deg"
 FAR_AWAY_M = 1_000_000.0
 
 
@@ -53,9 +58,10 @@ def local_positions(table: pd.DataFrame, crs: str, centroid: np.ndarray, source:
     return local
 
 
-NUMERIC_COLUMNS = ("frame", "time_us") + POSITION_PROJECTED + POSITION_WGS84 + ATTITUDE
+NUMERIC_COLUMNS = ("frame", "time_us") + POSITION_PROJECTED + POSITION_WGS84 + ATTITUDE + ATTITUDE_ANGLES + (ROLL,)
 REQUIRED_VALUES = ("frame", "time_us")  # a cell of these may not be empty
 BOOLEAN_COLUMNS = ("location_valid", "indoor")
+BOOLEAN_DEFAULTS = {"location_valid": True, "indoor": False}  # location_valid: and the position finite
 BOOLEAN_WORDS = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False,
                  "1.0": True, "0.0": False}
 DEGREE_RANGES = {"latitude": 90.0, "longitude": 180.0}
@@ -65,16 +71,27 @@ def _line(index) -> int:
     return int(index) + 2  # the file's line: the header is line 1
 
 
+# What pandas, numpy, R and spreadsheets write for a missing value (compared in lower case): such a
+# cell is no value, as an empty one (a frame without a GPS fix keeps its image and has no position).
+MISSING_MARKERS = ("", "nan", "-nan", "na", "n/a", "#n/a", "<na>", "null", "none")
+
+
+def _missing(raw: pd.Series) -> pd.Series:
+    return raw.isna() | raw.astype(str).str.strip().str.lower().isin(MISSING_MARKERS)
+
+
 def _numeric_column(path: Path, table: pd.DataFrame, column: str) -> pd.Series:
     raw = table[column]
-    values = pd.to_numeric(raw, errors="coerce")
-    empty = raw.isna() | (raw.astype(str).str.strip() == "")
+    empty = _missing(raw)
+    values = pd.to_numeric(raw.where(~empty), errors="coerce")
     bad = values.isna() & ~empty
     if bad.any():
         index = bad.idxmax()
         raise UserError(f"{path}: line {_line(index)}: column '{column}': {raw[index]!r} is not a number")
     if column in REQUIRED_VALUES and empty.any():
-        raise UserError(f"{path}: line {_line(empty.idxmax())}: column '{column}' is empty")
+        index = empty.idxmax()
+        what = "is empty" if pd.isna(raw[index]) or not str(raw[index]).strip() else f"has no value ({raw[index]!r})"
+        raise UserError(f"{path}: line {_line(index)}: column '{column}' {what}")
     finite = np.isfinite(values) | values.isna()
     if not finite.all():
         index = (~finite).idxmax()
@@ -83,13 +100,15 @@ def _numeric_column(path: Path, table: pd.DataFrame, column: str) -> pd.Series:
 
 
 def _boolean_column(path: Path, table: pd.DataFrame, column: str) -> pd.Series:
+    """True / False per row; a missing value (MISSING_MARKERS) is the column's default."""
     words = table[column].astype(str).str.strip().str.lower()
-    bad = ~words.isin(list(BOOLEAN_WORDS))
+    missing = _missing(table[column])
+    bad = ~words.isin(list(BOOLEAN_WORDS)) & ~missing
     if bad.any():
         index = bad.idxmax()
         raise UserError(f"{path}: line {_line(index)}: column '{column}': {table[column][index]!r} is not "
                         "true or false")
-    return words.map(BOOLEAN_WORDS).astype(bool)
+    return words.map(BOOLEAN_WORDS).where(~missing, BOOLEAN_DEFAULTS[column]).astype(bool)
 
 
 def _check_degrees(path: Path, table: pd.DataFrame) -> None:
@@ -160,23 +179,59 @@ def read_user_metadata(path: Path, n_frames: int, fps: float, crs: str, centroid
     if has_xyz or has_gps:
         out[["x", "y", "z"]] = local_positions(table, crs, centroid, str(path))
         valid = np.isfinite(out[["x", "y", "z"]].to_numpy()).all(axis=1)
+        out.attrs["missing_position"] = int((~valid).sum())  # a missing value (nan, NA, empty) in the group
+        if out.attrs["missing_position"]:
+            log.info(f"{path.name}: {out.attrs['missing_position']} of {n_frames} frames without a position "
+                     "(a missing value: nan, NA or empty)")
         if "location_valid" in table:
             valid &= table["location_valid"].to_numpy(bool)
         out["location_valid"] = valid
     else:
         out[["x", "y", "z"]] = np.nan
         out["location_valid"] = False
-    if _check_group(path, table.columns, ATTITUDE):
-        quat = table[list(ATTITUDE)].to_numpy(float)
-        norm = np.linalg.norm(quat, axis=1, keepdims=True)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[list(ATTITUDE)] = np.where(norm > 0, quat / norm, np.nan)
-    else:
-        out[list(ATTITUDE)] = np.nan
+    out[list(ATTITUDE)] = attitude_wxyz(path, table, crs, centroid)
     out["indoor"] = table["indoor"].to_numpy(bool) if "indoor" in table else False
     for column in ("camera_model", "camera_params"):
         out[column] = table[column].fillna("").astype(str).to_numpy() if column in table else ""
     return out
+
+
+def attitude_wxyz(path: Path, table: pd.DataFrame, crs: str, centroid: np.ndarray) -> np.ndarray:
+    """(N, 4) world_from_cam quaternions in the projected frame: the CSV's qw..qz (normalized), else
+    its yaw_deg / pitch_deg / roll_deg, else NaN; NaN rows where a value is missing."""
+    if _check_group(path, table.columns, ATTITUDE):
+        quat = table[list(ATTITUDE)].to_numpy(float)
+        norm = np.linalg.norm(quat, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(norm > 0, quat / norm, np.nan)
+    if not _check_group(path, table.columns, ATTITUDE_ANGLES):
+        if ROLL in table:
+            raise UserError(f"{path}: missing column 'yaw_deg' (roll_deg goes with yaw_deg and pitch_deg)")
+        return np.full((len(table), 4), np.nan)
+    roll = table[ROLL].to_numpy(float) if ROLL in table else np.zeros(len(table))
+    return world_from_cam_wxyz(table["yaw_deg"].to_numpy(float), table["pitch_deg"].to_numpy(float), roll,
+                               _north_bearings(table, crs, centroid))
+
+
+def _north_bearings(table: pd.DataFrame, crs: str, centroid: np.ndarray) -> np.ndarray:
+    """Per row the grid bearing of true north (rdc.io.geo.north_bearing_deg) at the frame's position,
+    at the scene's centroid where the frame has none (indoor positions are relative: the centroid)."""
+    shift = np.zeros((1, 3))
+    shift[0, :min(3, np.size(centroid))] = np.ravel(centroid)[:3]
+    lat_c, lon_c, _ = projected_to_wgs84(shift, crs)[0]
+    bearings = np.full(len(table), float(north_bearing_deg(lat_c, lon_c, crs)))
+    indoor = table["indoor"].to_numpy(bool) if "indoor" in table else np.zeros(len(table), bool)
+    if all(c in table for c in POSITION_WGS84):
+        lat, lon = table["latitude"].to_numpy(float), table["longitude"].to_numpy(float)
+    elif all(c in table for c in POSITION_PROJECTED):  # the CSV's own projected x, y (not yet local)
+        geo = projected_to_wgs84(table[list(POSITION_PROJECTED)].to_numpy(float), crs)
+        lat, lon = geo[:, 0], geo[:, 1]
+    else:
+        return bearings
+    here = north_bearing_deg(lat, lon, crs)
+    use = np.isfinite(here) & ~indoor
+    bearings[use] = here[use]
+    return bearings
 
 
 def write_table(path: Path, table: pd.DataFrame) -> None:

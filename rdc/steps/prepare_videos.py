@@ -33,8 +33,10 @@ def metadata_table(video: Path, info: dict, no_gt: bool, section: dict, crs: str
                    centroid: np.ndarray) -> pd.DataFrame:
     n, fps = info["frames"], info["fps"]
     csv = video.with_name(f"{video.stem}_metadata.csv")
+    missing_position = 0  # frames whose CSV position is a missing value (nan, NA, empty)
     if csv.is_file():
         table = read_user_metadata(csv, n, fps, crs, centroid)
+        missing_position = table.attrs.get("missing_position", 0)
     else:
         log.info(f"{video.name}: no {csv.name}, a generic video (time from fps, position unknown)")
         table = pd.DataFrame({"time_us": np.round(np.arange(n) * 1e6 / fps).astype(np.int64)})
@@ -55,6 +57,7 @@ def metadata_table(video: Path, info: dict, no_gt: bool, section: dict, crs: str
     table["lowfps"] = False
     table.loc[lowfps_indices(n, fps, section["lowfps"]), "lowfps"] = True
     table["chunk"] = np.arange(n) // section["max_sequence_length"]
+    table.attrs["missing_position"] = missing_position
     return table
 
 
@@ -94,11 +97,13 @@ def run(ctx: Context) -> None:
         (video_dir / "chunks").mkdir()
         for chunk, rows in table.groupby("chunk"):
             (video_dir / "chunks" / f"chunk_{chunk:03d}.txt").write_text("\n".join(rows["name"]) + "\n")
+        missing = int(table.attrs.get("missing_position", 0))
         summary[video.stem] = {"frames": info["frames"], "fps": info["fps"],
-                               "located": int(table.location_valid.sum()), "lowfps": int(table.lowfps.sum()),
-                               "no_groundtruth": no_gt}
+                               "located": int(table.location_valid.sum()), "missing_position": missing,
+                               "lowfps": int(table.lowfps.sum()), "no_groundtruth": no_gt}
         log.info(f"{video.name}: {info['frames']} frames at {info['fps']:.2f} fps, "
-                 f"{int(table.location_valid.sum())} with a position")
+                 f"{int(table.location_valid.sum())} with a position"
+                 + (f", {missing} without (a missing value in {csv.name})" if missing else ""))
     ctx.report["videos"] = summary
 
 
