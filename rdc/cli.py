@@ -396,7 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help="metres added to every altitude (to the scan's vertical datum: docs/guide.md)")
     metadata.add_argument("--altitude", choices=("abs", "rel"), default="abs",
                           help="dji-srt: abs_alt, or rel_alt (height above take-off)")
-    metadata.add_argument("--columns", default="", help="csv: OURS=THEIRS for time, latitude, longitude, altitude")
+    metadata.add_argument("--columns", default="", help="csv: OURS=THEIRS for time, latitude, longitude, altitude "
+                          "and the gimbal's yaw, pitch, roll (degrees)")
     metadata.add_argument("--time-unit", choices=("s", "ms", "us", "iso"), default="s", help="csv: the time column's unit")
     metadata.add_argument("--absolute", action="store_true",
                           help="csv: numeric times are since the Unix epoch, not since the video's start")

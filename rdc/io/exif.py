@@ -1,7 +1,8 @@
-"""EXIF of photos: GPS position and capture time (Pillow)."""
+"""EXIF of photos: GPS position and capture time (Pillow); a DJI photo's gimbal attitude (its XMP)."""
 
 from __future__ import annotations
 
+import re
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -21,7 +22,8 @@ def _degrees(dms, ref) -> float:
 
 
 def read_exif(path: Path) -> dict:
-    """{'latitude', 'longitude', 'altitude'} when the photo has GPS, 'time_us' when it has a date."""
+    """{'latitude', 'longitude', 'altitude'} when the photo has GPS, 'time_us' when it has a date,
+    'yaw_deg', 'pitch_deg', 'roll_deg' when it is a DJI photo with its gimbal's attitude."""
     with Image.open(path) as image:
         exif = image.getexif()
         size = image.size
@@ -33,6 +35,7 @@ def read_exif(path: Path) -> dict:
         altitude = float(gps.get(6, 0.0))
         below = gps.get(5, 0)
         out["altitude"] = -altitude if below in (1, b"\x01") else altitude
+    out.update(dji_gimbal_attitude(path))
     stamp = exif.get_ifd(EXIF_IFD).get(DATETIME_ORIGINAL) or exif.get(0x0132)
     if stamp:
         try:
@@ -41,6 +44,36 @@ def read_exif(path: Path) -> dict:
         except ValueError:
             pass
     return out
+
+
+# DJI's XMP fields of the camera's attitude (drone-dji namespace, degrees): the gimbal's angles are
+# absolute, in the NED frame with rotation order ZYX (DJI's manuals: yaw from true north clockwise,
+# pitch 0 horizontal and -90 straight down, roll), i.e. the camera's own attitude, what
+# rdc.geometry.attitude converts. The Flight{Yaw,Pitch,Roll}Degree fields are the aircraft's body,
+# which the gimbal turns away from: not the camera's, not used.
+DJI_GIMBAL = {"yaw_deg": "GimbalYawDegree", "pitch_deg": "GimbalPitchDegree", "roll_deg": "GimbalRollDegree"}
+XMP_BYTES = 1 << 20  # the XMP packet sits in the file's first segments
+_NUMBER = r"\s*([-+]?\d+(?:\.\d*)?)\s*"
+
+
+def dji_gimbal_attitude(path: Path) -> dict:
+    """{'yaw_deg', 'pitch_deg', 'roll_deg'} of a DJI photo's XMP (attribute or element form), {} when
+    it has no gimbal yaw and pitch (roll alone missing: 0)."""
+    with open(path, "rb") as f:
+        head = f.read(XMP_BYTES)
+    start, end = head.find(b"<x:xmpmeta"), head.find(b"</x:xmpmeta>")
+    if start < 0 or end < start:
+        return {}
+    xmp = head[start:end].decode("utf-8", errors="replace")
+    angles = {}
+    for ours, field in DJI_GIMBAL.items():
+        found = (re.search(rf'drone-dji:{field}\s*=\s*"{_NUMBER}"', xmp)
+                 or re.search(rf"<drone-dji:{field}>{_NUMBER}</drone-dji:{field}>", xmp))
+        if found:
+            angles[ours] = float(found.group(1))
+    if "yaw_deg" not in angles or "pitch_deg" not in angles:
+        return {}
+    return {"roll_deg": 0.0, **angles}
 
 
 def decoded_size(path: Path) -> tuple[int, int]:

@@ -1,7 +1,8 @@
 """prepare_pictures: one camera group per folder of Pictures/, with EXIF GPS converted like videos'.
 
 Writes `pictures/<group>/`: the images (symbolic links to the input, RAW files developed to jpg)
-and metadata.csv (rdc.io.metadata.COLUMNS; frame = index in the group's sorted order).
+and metadata.csv (rdc.io.metadata.COLUMNS; frame = index in the group's sorted order; qw..qz from a
+DJI photo's gimbal angles, rdc.io.exif.dji_gimbal_attitude).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from rdc.errors import UserError
 from rdc.io.cameras import known_camera_columns
 from rdc.io.exif import decoded_size, read_exif
 from rdc.io.layout import RAW_SUFFIXES, check_unique_sequences, find_groups, group_source
-from rdc.io.metadata import local_positions, write_table
+from rdc.io.metadata import attitude_wxyz, local_positions, write_table
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.prepare_pictures")
@@ -82,7 +83,8 @@ def group_table(group: str, images: list[Path], out_dir: Path, crs: str,
         rows.append({"frame": index, "name": name, "image": f"pictures/{group}/{target.name}",
                      "time_us": exif.get("time_us", 0), "width": exif["width"], "height": exif["height"],
                      "latitude": exif.get("latitude", np.nan), "longitude": exif.get("longitude", np.nan),
-                     "altitude": exif.get("altitude", np.nan)})
+                     "altitude": exif.get("altitude", np.nan),
+                     **{angle: exif.get(angle, np.nan) for angle in ("yaw_deg", "pitch_deg", "roll_deg")}})
     table = pd.DataFrame(rows)
     names = table["name"].tolist()
     if len(set(names)) != len(names):
@@ -92,8 +94,7 @@ def group_table(group: str, images: list[Path], out_dir: Path, crs: str,
     local = local_positions(table, crs, centroid, f"Pictures/{group}")
     table["x"], table["y"], table["z"] = local[:, 0], local[:, 1], local[:, 2]
     table["location_valid"] = np.isfinite(local).all(axis=1)
-    for column in ("qw", "qx", "qy", "qz"):
-        table[column] = np.nan
+    table[["qw", "qx", "qy", "qz"]] = attitude_wxyz(Path(f"Pictures/{group}"), table, crs, centroid)
     table["fps"] = 0.0
     table["camera_model"], table["camera_params"] = "", ""
     known_camera_columns(table, camera_yaml)
@@ -112,8 +113,10 @@ def run(ctx: Context) -> None:
         camera_yaml = group_source(ctx.input("Pictures"), group) / "camera.yaml"
         table = group_table(group, images, group_dir, ctx.config["crs"], centroid, camera_yaml)
         write_table(group_dir / "metadata.csv", table)
-        ctx.report[group] = {"photos": len(table), "located": int(table.location_valid.sum())}
-        log.info(f"Pictures/{group}: {len(table)} photos, {int(table.location_valid.sum())} with GPS")
+        oriented = int(table.qw.notna().sum())
+        ctx.report[group] = {"photos": len(table), "located": int(table.location_valid.sum()), "oriented": oriented}
+        log.info(f"Pictures/{group}: {len(table)} photos, {int(table.location_valid.sum())} with GPS"
+                 + (f", {oriented} with the gimbal's attitude (DJI XMP)" if oriented else ""))
     if not groups:
         log.info("no photo in Pictures/")
 

@@ -7,7 +7,9 @@ track, absolute UTC times), `csv_map` (any CSV, with a map from our column names
 track get no position) into the table `rdc.io.metadata.read_user_metadata` reads.
 
 Altitudes are written as the source gives them, plus `altitude_offset_m`: they must be in the
-scan's vertical datum (docs/guide.md, "Vertical datum").
+scan's vertical datum (docs/guide.md, "Vertical datum"). A track that carries the camera's attitude
+(a flight log's gimbal columns, an enterprise drone's SRT `gb_yaw`) adds `yaw_deg`, `pitch_deg`,
+`roll_deg` (rdc.geometry.attitude's convention), which prepare_videos turns into `qw qx qy qz`.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import pandas as pd
 from rdc.errors import UserError
 
 FORMATS = ("dji-srt", "gpx", "csv")
+ATTITUDE_FIELDS = ("yaw_deg", "pitch_deg", "roll_deg")
 
 
 @dataclass
@@ -34,11 +37,17 @@ class Track:
     altitude: np.ndarray
     absolute: bool
     source: str
+    # The camera's attitude in degrees (rdc.geometry.attitude: heading from true north, pitch from
+    # the horizontal, roll), None when the source carries none.
+    yaw_deg: np.ndarray | None = None
+    pitch_deg: np.ndarray | None = None
+    roll_deg: np.ndarray | None = None
 
     def __post_init__(self):
         order = np.argsort(self.time_s, kind="stable")
-        for name in ("time_s", "latitude", "longitude", "altitude"):
-            setattr(self, name, np.asarray(getattr(self, name), float)[order])
+        for name in ("time_s", "latitude", "longitude", "altitude") + ATTITUDE_FIELDS:
+            if getattr(self, name) is not None:
+                setattr(self, name, np.asarray(getattr(self, name), float)[order])
         if len(self.time_s) == 0:
             raise UserError(f"{self.source}: no position found")
 
@@ -75,7 +84,32 @@ def frames_table(track: Track, n_frames: int, fps: float, video_start_s: float |
         table[name] = np.where(valid, values, np.nan)
     table["altitude"] += altitude_offset_m
     table["location_valid"] = valid.astype(int)
+    if track.yaw_deg is not None:
+        known = np.isfinite(track.yaw_deg) & np.isfinite(track.pitch_deg) & np.isfinite(track.roll_deg)
+        times = track.time_s[known]
+        oriented = valid & _within(times, wanted, 0.5 / fps, max_gap_s)
+        for name in ATTITUDE_FIELDS:
+            angles = interpolate_degrees(wanted, times, getattr(track, name)[known])
+            table[name] = np.where(oriented, angles, np.nan)
     return table
+
+
+def _within(samples: np.ndarray, wanted: np.ndarray, margin_s: float, max_gap_s: float) -> np.ndarray:
+    """Times inside the samples' span (give or take `margin_s`) and within `max_gap_s` of one."""
+    if len(samples) == 0:
+        return np.zeros(len(wanted), bool)
+    return ((wanted >= samples[0] - margin_s) & (wanted <= samples[-1] + margin_s)
+            & (_gap_to_samples(samples, wanted) <= max_gap_s))
+
+
+def interpolate_degrees(wanted: np.ndarray, times: np.ndarray, degrees: np.ndarray) -> np.ndarray:
+    """Angles at `wanted` times, linearly between samples along the shorter way round (179 then -179
+    passes through 180, not 0), in (-180, 180]."""
+    if len(times) == 0:
+        return np.full(len(wanted), np.nan)
+    unwrapped = np.degrees(np.unwrap(np.radians(degrees)))
+    values = np.interp(wanted, times, unwrapped)
+    return 180.0 - np.mod(180.0 - values, 360.0)
 
 
 def _gap_to_samples(samples: np.ndarray, wanted: np.ndarray) -> np.ndarray:

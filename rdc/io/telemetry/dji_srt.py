@@ -8,6 +8,9 @@ text. Two published layouts are read:
 - Phantom 3/4, Mavic Pro: `GPS(2.352222,48.856613,19) BAROMETER:52.3` (longitude first; the third
   number is the GPS fix's satellite count or altitude, BAROMETER the height above take-off).
 
+Consumer drones' captions carry no attitude; enterprise ones (Mavic 3E/3T, Matrice 30) add the
+gimbal's `[gb_yaw: .. gb_pitch: .. gb_roll: ..]`, read when present (rdc.geometry.attitude's angles).
+
 `altitude`: `abs` (abs_alt, or the GPS altitude) or `rel` (rel_alt or BAROMETER, height above the take-off
 point; add the take-off point's altitude with `altitude_offset_m`).
 """
@@ -64,9 +67,19 @@ def read(path: Path, altitude: str = "abs", **_) -> Track:
     for block in re.split(r"\n\s*\n", text):
         time_s, position = _block_time_s(block), _block_position(block, altitude)
         if time_s is not None and position is not None and not (position[0] == 0 and position[1] == 0):
-            rows.append((time_s, *position))  # (0, 0): DJI's "no GPS fix"
+            rows.append((time_s, *position, *_block_attitude(block)))  # (0, 0): DJI's "no GPS fix"
     if not rows:
         raise UserError(f"{path}: no subtitle block with a position (expected DJI's "
                         "'[latitude: ..] [longitude: ..]' or 'GPS(lon,lat,alt)' layout)")
-    time_s, latitude, longitude, height = np.array(rows).T
-    return Track(time_s, latitude, longitude, height, absolute=False, source=str(path))
+    time_s, latitude, longitude, height, yaw, pitch, roll = np.array(rows, float).T
+    attitude = ({"yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": np.nan_to_num(roll)}
+                if np.isfinite(yaw).any() else {})
+    return Track(time_s, latitude, longitude, height, absolute=False, source=str(path), **attitude)
+
+
+def _block_attitude(text: str) -> tuple[float, float, float]:
+    """The gimbal's (yaw, pitch, roll) of an enterprise drone's caption, NaN where absent."""
+    angles = [_field(text, name) for name in ("gb_yaw", "gb_pitch", "gb_roll")]
+    if angles[0] is None or angles[1] is None:
+        return np.nan, np.nan, np.nan
+    return angles[0], angles[1], np.nan if angles[2] is None else angles[2]
