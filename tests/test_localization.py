@@ -286,3 +286,55 @@ def test_too_few_frames_is_a_clear_error(synth_small, tmp_path):
     (root / "scene.yaml").write_text("input: input\nsample_frames:\n  total_frames: 2\n")
     with pytest.raises(UserError, match="only 2 frames were sampled"):
         Pipeline(load_config(root / "scene.yaml")).run(until="sfm")
+
+
+def test_a_weakly_textured_video_gets_the_sfms_lower_sift_threshold(synth_small, synth_small_localized, tmp_path):
+    """flight_pass's frames 36-55 with a fifth of their contrast (what a dim, plain scene gives): at
+    COLMAP's default SIFT threshold, as localize_videos extracted before, most frames find too few
+    keypoints to localize (measured: 5 of 20, the model's own); with the SfM's rule, chosen once from
+    the video's low-fps frames, every frame localizes, and the reports say at which threshold."""
+    import os
+
+    import cv2
+
+    from rdc.io.colmap import DEFAULT_PEAK_THRESHOLD
+    from rdc.steps import localize_videos
+
+    ws = Path(synth_small_localized["workspace"])
+    copy = tmp_path / "workspace"
+    for item in ("sfm", "georegistered", ".rdc", "videos/flight_pass"):
+        shutil.copytree(ws / item, copy / item, copy_function=os.link, ignore=shutil.ignore_patterns("*.running"))
+    video = copy / "videos" / "flight_pass"
+    table = pd.read_csv(video / "metadata.csv", dtype={"name": str}).iloc[36:56]
+    (video / "metadata.csv").unlink()  # hard links: replaced, never written through
+    table.to_csv(video / "metadata.csv", index=False)
+    for name in table.name:
+        path = video / "frames" / f"{name}.jpg"
+        image = cv2.imread(str(path)).astype(float)
+        path.unlink()
+        cv2.imwrite(str(path), np.clip(128 + (image - image.mean()) / 5, 0, 255).astype(np.uint8))
+    config = dict(synth_small_localized, workspace=str(copy))
+    step = localize_videos.STEP
+
+    real_rule = localize_videos.choose_peak_threshold
+    localize_videos.choose_peak_threshold = lambda *args, **kwargs: (DEFAULT_PEAK_THRESHOLD, -1)
+    try:
+        before = Pipeline(config).run_step(step)["report"]["videos"]["flight_pass"]
+    finally:
+        localize_videos.choose_peak_threshold = real_rule
+    shutil.rmtree(copy / "localized")
+    after = Pipeline(config).run_step(step)["report"]["videos"]["flight_pass"]
+
+    assert before["sift_peak_threshold"] == DEFAULT_PEAK_THRESHOLD
+    assert after["localized"] >= before["localized"] and after["localized"] == len(table)
+    # the rule: under sfm.min_keypoints at the default, a third, and a ninth when a third is not enough
+    assert after["probe_keypoints"] < synth_small_localized["sfm"]["min_keypoints"]
+    assert any(after["sift_peak_threshold"] == pytest.approx(DEFAULT_PEAK_THRESHOLD / k) for k in (3, 9))
+    saved = json.loads((copy / "localized" / "flight_pass" / "report.json").read_text())
+    assert saved["sift_peak_threshold"] == after["sift_peak_threshold"]
+    estimated = model_poses(pycolmap.Reconstruction(str(copy / "localized" / "flight_pass" / "model")))
+    errors = pose_errors(estimated, true_poses(synth_small, "flight_pass"))
+    assert len(estimated) == len(table) and errors["median_center_error_m"] < 0.02
+    with_default = before["localized"]
+    print(f"\nweak texture: {with_default}/{len(table)} frames localized at the default SIFT threshold, "
+          f"{after['localized']}/{len(table)} at {after['sift_peak_threshold']:.5f}")

@@ -8,8 +8,13 @@ Per video, linear in its number of frames and without global re-mapping:
    their points), and its pose estimated by RANSAC PnP + refinement; a localized frame passes its
    inlier 3D points on to the next frames. Only a sliding window of neighbours is kept in memory.
 
+Every frame of a video is extracted at one SIFT peak threshold, chosen once per video from a few of
+its low-fps frames by the SfM's weak-texture rule (rdc.io.colmap.choose_peak_threshold: COLMAP's
+default, else a third, else a ninth of it).
+
 Writes `localized/<video>/`: model/ (COLMAP: that video's camera and poses only), localization.csv
-(frame, name, source, inliers), failed.txt (frames that could not be localized); report.json.
+(frame, name, source, inliers), failed.txt (frames that could not be localized), report.json (frames,
+localized, failed, sift_peak_threshold, probe_keypoints).
 """
 
 from __future__ import annotations
@@ -31,7 +36,8 @@ from rdc.errors import UserError
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.refine import refine_camera, refine_pose
 from rdc.io.cameras import intrinsics_fixed
-from rdc.io.colmap import CPU, cam_from_world, extract_camera_group, extraction_options, match_pairs
+from rdc.io.colmap import (CPU, DEFAULT_PEAK_THRESHOLD, cam_from_world, choose_peak_threshold, extract_camera_group,
+                           extraction_options, match_pairs)
 from rdc.io.colmap import poses_only_model, write_model
 from rdc.io.metadata import read_table
 from rdc.io.video import open_frames
@@ -42,6 +48,7 @@ from rdc.step import Context, Step, unit_key
 from rdc.workspace import digest
 
 log = logging.getLogger("rdc.localize_videos")
+UNIT_VERSION = "sift-threshold-per-video"  # in each video's unit key: units made before it are redone
 
 
 @dataclass
@@ -111,11 +118,12 @@ def model_reference(reconstruction: pycolmap.Reconstruction, database: pycolmap.
 
 
 class FrameLocalizer:
-    def __init__(self, camera: CameraModel, section: dict, sfm_section: dict):
+    def __init__(self, camera: CameraModel, section: dict, sfm_section: dict,
+                 peak_threshold: float = DEFAULT_PEAK_THRESHOLD):
         self.camera = camera.to_pycolmap()
         self.section = section
         self.extractor = pycolmap.FeatureExtractor.create(
-            extraction_options(sfm_section["max_image_size"], sfm_section["max_num_features"]), CPU)
+            extraction_options(sfm_section["max_image_size"], sfm_section["max_num_features"], peak_threshold), CPU)
         self.matcher = cv2.BFMatcher(cv2.NORM_L2)
         self.estimation = pycolmap.AbsolutePoseEstimationOptions()
         self.estimation.ransac.max_error = section["pnp_max_error_px"]
@@ -202,6 +210,16 @@ def lowfps_pairs(new: pd.DataFrame, in_model: pd.DataFrame, model_centers: dict,
     return sorted({tuple(sorted(p)) for p in pairs if p[0] != p[1]})
 
 
+def video_peak_threshold(ws: Path, lowfps: pd.DataFrame, sfm: dict, scratch: Path) -> tuple[float, int]:
+    """The SfM's weak-texture rule (rdc.io.colmap.choose_peak_threshold) on a few of the video's
+    low-fps frames: (SIFT peak threshold for all its frames, median keypoints at the default)."""
+    options = extraction_options(sfm["max_image_size"], sfm["max_num_features"])
+    threshold, keypoints = choose_peak_threshold(ws, lowfps.sort_values("frame").image.tolist(),
+                                                 {"model": sfm["camera_model"]}, options, sfm["min_keypoints"],
+                                                 scratch)
+    return threshold, keypoints
+
+
 def localize_video(ctx: Context, table: pd.DataFrame, reconstruction: pycolmap.Reconstruction,
                    database_path: Path, georegistered: bool, out: Path) -> dict:
     section, ws = ctx.section, ctx.workspace.root
@@ -212,10 +230,18 @@ def localize_video(ctx: Context, table: pd.DataFrame, reconstruction: pycolmap.R
     lowfps_new = table[table.lowfps.astype(bool) & ~table.image.isin(names_in_model)]
     _ensure_frames(ws, table[table.lowfps.astype(bool)], video)
     camera_id = reconstruction.find_image_with_name(in_model.image.iloc[0]).camera_id if len(in_model) else -1
+    sfm = ctx.config["sfm"]
+    sift = {"sift_peak_threshold": DEFAULT_PEAK_THRESHOLD, "probe_keypoints": None}
+    if table.lowfps.astype(bool).any():
+        threshold, keypoints = video_peak_threshold(ws, table[table.lowfps.astype(bool)], sfm, out)
+        sift = {"sift_peak_threshold": threshold, "probe_keypoints": keypoints}
+        if threshold != DEFAULT_PEAK_THRESHOLD:
+            log.info(f"{video}: weak texture ({keypoints} SIFT keypoints per frame at the default threshold), "
+                     f"extracting with peak threshold {threshold:.4g}")
     if len(lowfps_new):
-        sfm = ctx.config["sfm"]
         extract_camera_group(database_path, ws, lowfps_new.image.tolist(), {"model": sfm["camera_model"]},
-                             extraction_options(sfm["max_image_size"], sfm["max_num_features"]),
+                             extraction_options(sfm["max_image_size"], sfm["max_num_features"],
+                                                sift["sift_peak_threshold"]),
                              existing_camera_id=camera_id)
         centers = {reconstruction.image(i).name: reconstruction.image(i).projection_center()
                    for i in reconstruction.reg_image_ids()}
@@ -226,18 +252,18 @@ def localize_video(ctx: Context, table: pd.DataFrame, reconstruction: pycolmap.R
                   if reconstruction.image(i).name in set(table.image)}
     if not registered:
         log.warning(f"{video}: no frame could be registered to the model; the video is skipped")
-        return {"video": video, "poses": {}, "camera": None, "rows": []}
+        return {"video": video, "poses": {}, "camera": None, "rows": [], **sift}
     camera = CameraModel.from_pycolmap(next(iter(registered.values())).camera)
     poses = {name: cam_from_world(image) for name, image in registered.items()}
     rows = [{"frame": int(f), "name": n, "source": "model" if img in names_in_model else "lowfps", "inliers": -1}
             for f, n, img in table[table.image.isin(poses)][["frame", "name", "image"]].itertuples(index=False)]
     observations = ObservationLog(out / "work" / video, int(table.groupby("chunk").size().max()))
     rows += sequential_pass(ctx, table, reconstruction, database_path, camera, poses, observations,
-                            ctx.resume_dir() / video)
+                            ctx.resume_dir() / video, sift["sift_peak_threshold"])
     if section["refine_intrinsics"] and not intrinsics_fixed(table, ctx.config["sfm"]["known_intrinsics"]):
         camera = refine_video_camera(camera, observations, poses, section)
     shutil.rmtree(out / "work" / video)
-    return {"video": video, "poses": poses, "camera": camera, "rows": rows}
+    return {"video": video, "poses": poses, "camera": camera, "rows": rows, **sift}
 
 
 def refine_video_camera(camera: CameraModel, observations: ObservationLog, poses: dict, section: dict):
@@ -257,7 +283,8 @@ def refine_video_camera(camera: CameraModel, observations: ObservationLog, poses
     return refined
 
 
-def sequential_pass(ctx, table, reconstruction, database_path, camera, poses, observations, work: Path) -> list[dict]:
+def sequential_pass(ctx, table, reconstruction, database_path, camera, poses, observations, work: Path,
+                    peak_threshold: float = DEFAULT_PEAK_THRESHOLD) -> list[dict]:
     """Localize the frames not registered yet, in time order, against nearby registered frames: each
     chunk of the video (prepare_videos' `chunk`) an executor's unit, starting from the anchors alone.
     A chunk's result is kept in `work` as it completes: an interrupted run resumes at the others."""
@@ -273,7 +300,8 @@ def sequential_pass(ctx, table, reconstruction, database_path, camera, poses, ob
     shutil.rmtree(model_dir, ignore_errors=True)
     write_model(reconstruction, model_dir)  # with this video's low-fps frames: what every chunk reads
     units = [ChunkUnit(work / f"chunk_{chunk:05d}", rows[["frame", "name", "image"]], str(ctx.workspace.root), camera,
-                       anchors.frame.to_numpy(), anchors.image.to_numpy(), ctx.section, ctx.config["sfm"])
+                       anchors.frame.to_numpy(), anchors.image.to_numpy(), ctx.section, ctx.config["sfm"],
+                       peak_threshold)
              for chunk, rows in todo.groupby("chunk")]
     setup = Setup(open_model, (str(model_dir), str(database_path)), token=f"localize-{work}")
     pending = [u for u in units if not (u.folder / "rows.csv").is_file()]
@@ -306,6 +334,7 @@ class ChunkUnit:
     anchor_images: np.ndarray
     section: dict
     sfm_section: dict
+    peak_threshold: float = DEFAULT_PEAK_THRESHOLD  # the video's SIFT threshold (video_peak_threshold)
 
 
 def open_model(model_dir: str, database_path: str):
@@ -317,7 +346,7 @@ def localize_chunk(state, unit: ChunkUnit) -> int:
     """Localize a chunk's frames in time order (an executor's unit); writes rows.csv last (done)."""
     reconstruction, database = state
     section = unit.section
-    localizer = FrameLocalizer(unit.camera, section, unit.sfm_section)
+    localizer = FrameLocalizer(unit.camera, section, unit.sfm_section, unit.peak_threshold)
     cache: OrderedDict[str, Reference] = OrderedDict()
     partial = unit.folder.with_name(f".{unit.folder.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
@@ -404,11 +433,9 @@ def run(ctx: Context) -> None:
         video = table.sequence.iloc[0]
         if table.no_groundtruth.astype(bool).all():
             continue
-        key = unit_key(digest(metadata_path), model_run, section_key)
+        key = unit_key(digest(metadata_path), model_run, section_key, UNIT_VERSION)
         if ctx.reuse("localized", video, key):  # localized against this same model before
-            failed = (out / video / "failed.txt").read_text().split()
-            report[video] = {"frames": len(table), "localized": len(table) - len(failed), "failed": len(failed),
-                             "reused": True}
+            report[video] = {**json.loads((out / video / "report.json").read_text()), "reused": True}
             log.info(f"{video}: localized before against the same model, kept")
             continue
         result = localize_video(ctx, table, reconstruction, database_path, georegistered, out)
@@ -421,7 +448,10 @@ def run(ctx: Context) -> None:
         (video_dir / "failed.txt").write_text("".join(f"{n}\n" for n in failed))
         if result["camera"] is not None:
             write_model(poses_only_model(result["camera"], result["poses"]), video_dir / "model")
-        report[video] = {"frames": len(table), "localized": len(table) - len(failed), "failed": len(failed)}
+        report[video] = {"frames": len(table), "localized": len(table) - len(failed), "failed": len(failed),
+                         "sift_peak_threshold": result["sift_peak_threshold"],
+                         "probe_keypoints": result["probe_keypoints"]}
+        (video_dir / "report.json").write_text(json.dumps(report[video], indent=2))
         level = logging.WARNING if failed else logging.INFO
         log.log(level, f"{video}: {len(table) - len(failed)}/{len(table)} frames localized"
                 + (f", failed: {', '.join(failed[:5])}{'...' if len(failed) > 5 else ''}" if failed else ""))
