@@ -63,6 +63,28 @@ def _run(scene: Path) -> float:
     return time.time() - started
 
 
+def test_sift_on_every_core_writes_the_rows_of_one_thread(synth_small, tmp_path):
+    """The SfM's extraction (rdc.io.colmap.extract_in_order) on two threads: its database row for row
+    that of a one-thread extraction (COLMAP's threads alone write the images in finishing order)."""
+    from rdc.io.colmap import CameraGroup, extract_camera_group, extract_in_order, extraction_options
+
+    root = synth_small / "input" / "Pictures"
+    names = [p.relative_to(root).as_posix() for p in sorted(root.rglob("*.jpg"))][:12]
+    groups = [CameraGroup(names[:8], {"model": "OPENCV"}),
+              CameraGroup(names[8:], {"model": "SIMPLE_RADIAL"}, peak_threshold=0.002)]
+    one_thread = tmp_path / "one.db"
+    for group in groups:
+        extract_camera_group(one_thread, root, group.names, group.camera,
+                             extraction_options(1600, 8192, group.peak_threshold))
+    two_threads = tmp_path / "two.db"
+    extract_in_order(two_threads, root, groups, 1600, 8192, num_threads=2)
+    assert _content(two_threads) == _content(one_thread)
+    with sqlite3.connect(two_threads) as db:
+        assert [n for (n,) in db.execute("select name from images order by image_id")] == names
+        assert db.execute("select count(*) from cameras").fetchone() == (2,)
+        assert db.execute("select min(rows) from keypoints").fetchone()[0] > 500
+
+
 @pytest.mark.slow
 def test_two_runs_give_byte_identical_outputs(synth_small, tmp_path, capsys):
     scene = tmp_path / "scene"

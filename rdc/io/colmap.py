@@ -4,6 +4,7 @@ models read and written, poses-only models."""
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +19,12 @@ CPU = pycolmap.Device.cpu
 DEFAULT_PEAK_THRESHOLD = pycolmap.FeatureExtractionOptions().sift.peak_threshold
 
 
-def extraction_options(max_image_size: int, max_num_features: int,
-                       peak_threshold: float = DEFAULT_PEAK_THRESHOLD) -> pycolmap.FeatureExtractionOptions:
+def extraction_options(max_image_size: int, max_num_features: int, peak_threshold: float = DEFAULT_PEAK_THRESHOLD,
+                       num_threads: int = 1) -> pycolmap.FeatureExtractionOptions:
+    """SIFT options; one thread unless told: COLMAP writes a new image's row when its features are done,
+    so with threads the database's image ids follow the finishing order (see extract_in_order)."""
     options = pycolmap.FeatureExtractionOptions()
-    options.num_threads = 1  # the database's image ids follow the threads' finishing order otherwise
+    options.num_threads = num_threads
     options.max_image_size = max_image_size
     options.sift.max_num_features = max_num_features
     options.sift.peak_threshold = peak_threshold
@@ -39,7 +42,8 @@ def choose_peak_threshold(image_root: Path, names: list[str], camera: dict,
     for attempt in range(3):
         database = scratch / f"probe_{attempt}.db"
         database.unlink(missing_ok=True)
-        trial = extraction_options(options.max_image_size, options.sift.max_num_features, threshold)
+        # every core: in a probe database the ids do not matter, each image's SIFT alone is deterministic
+        trial = extraction_options(options.max_image_size, options.sift.max_num_features, threshold, num_threads=-1)
         extract_camera_group(database, image_root, probe, camera, trial)
         db = pycolmap.Database.open(str(database))
         medians.append(int(np.median([db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()])))
@@ -65,6 +69,72 @@ def extract_camera_group(database: Path, image_root: Path, names: list[str], cam
         reader.existing_camera_id = existing_camera_id
     pycolmap.extract_features(database, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=options, device=CPU)
+
+
+@dataclass(frozen=True)
+class CameraGroup:
+    """Images sharing one camera, extracted with one SIFT peak threshold (and a camera mask)."""
+    names: list[str]
+    camera: dict  # model and optional params string
+    peak_threshold: float = DEFAULT_PEAK_THRESHOLD
+    mask: Path | None = None
+
+
+REGISTER_IMAGE_SIZE = 160  # the first pass's thumbnails: decoding the image is all it costs
+
+
+def register_in_order(database: Path, image_root: Path, groups: list[CameraGroup], max_num_features: int) -> None:
+    """First of the two passes of extract_in_order: the groups' cameras, rigs, frames, pose priors and
+    images written in the order given (one thread, SIFT on thumbnails, then those features cleared).
+    Raises if the database held images already (its features would be cleared) or if an image is
+    missing or out of order afterwards."""
+    db = pycolmap.Database.open(str(database))
+    held = db.num_images()
+    db.close()
+    if held:
+        raise ValueError(f"{database}: holds {held} images already; register_in_order needs a new database")
+    for group in groups:
+        extract_camera_group(database, image_root, group.names, group.camera,
+                             extraction_options(REGISTER_IMAGE_SIZE, max_num_features, group.peak_threshold),
+                             group.mask)
+    db = pycolmap.Database.open(str(database))
+    try:
+        by_id = [image.name for image in sorted(db.read_all_images(), key=lambda image: image.image_id)]
+        db.clear_keypoints()
+        db.clear_descriptors()
+    finally:
+        db.close()
+    read = set(by_id)  # an unreadable image is left out, as by a one-thread extraction
+    expected = [name for group in groups for name in group.names if name in read]
+    if by_id != expected:
+        raise RuntimeError(f"{database}: the images were registered as {len(by_id)} in another order or number "
+                           f"than the {len(expected)} given (first: {expected[:1]})")
+
+
+def extract_in_order(database: Path, image_root: Path, groups: list[CameraGroup], max_image_size: int,
+                     max_num_features: int, num_threads: int = -1) -> None:
+    """SIFT for every group on `num_threads` (-1: every core), a new database's rows the same as a
+    one-thread extraction's: the images registered in order first (register_in_order), then COLMAP's
+    threads fill in the features of those existing images (each image's SIFT alone is deterministic;
+    an existing image keeps its id, camera and frame)."""
+    register_in_order(database, image_root, groups, max_num_features)
+    extract_registered(database, image_root, groups, max_image_size, max_num_features, num_threads)
+
+
+def extract_registered(database: Path, image_root: Path, groups: list[CameraGroup], max_image_size: int,
+                       max_num_features: int, num_threads: int = -1) -> None:
+    """Second pass of extract_in_order: the features of the registered images, on `num_threads`."""
+    for group in groups:
+        extract_camera_group(database, image_root, group.names, group.camera,
+                             extraction_options(max_image_size, max_num_features, group.peak_threshold, num_threads),
+                             group.mask)
+    db = pycolmap.Database.open(str(database))
+    try:
+        missing = [image.name for image in db.read_all_images() if not db.exists_keypoints(image.image_id)]
+    finally:
+        db.close()
+    if missing:
+        raise RuntimeError(f"{database}: no features written for {len(missing)} images (first: {missing[0]})")
 
 
 # COLMAP's RANSAC seeds itself from the clock unless given a seed (random_seed -1): two runs then verify

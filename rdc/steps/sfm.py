@@ -17,8 +17,8 @@ from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
 from rdc.io.cameras import intrinsics_fixed
-from rdc.io.colmap import (CPU, choose_peak_threshold, extract_camera_group, extraction_options, match_pairs,
-                           verification_options, write_model)
+from rdc.io.colmap import (CPU, CameraGroup, choose_peak_threshold, extract_registered, extraction_options,
+                           match_pairs, register_in_order, verification_options, write_model)
 from rdc.io.metadata import read_tables, sampled_videos_digest
 from rdc.progress import sqlite_rows
 from rdc.step import Context, Step
@@ -141,6 +141,26 @@ def final_bundle_adjustment(reconstruction: pycolmap.Reconstruction, fixed_camer
     pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve()
 
 
+def camera_groups(ctx: Context, frames: pd.DataFrame, scratch: Path) -> tuple[dict[str, CameraGroup], list[str]]:
+    """{sequence: CameraGroup} in the frames' order, and the sequences whose intrinsics are fixed; each
+    group's SIFT threshold from a few of its images (rdc.io.colmap.choose_peak_threshold)."""
+    section, ws = ctx.section, ctx.workspace.root
+    options = extraction_options(section["max_image_size"], section["max_num_features"])
+    groups, fixed = {}, []
+    for sequence, rows in frames.groupby("sequence", sort=False):
+        camera = camera_for(rows, section["camera_model"], section["known_intrinsics"])
+        threshold, keypoints = choose_peak_threshold(ws, rows.image.tolist(), camera, options,
+                                                     section["min_keypoints"], scratch)
+        if threshold != options.sift.peak_threshold:
+            log.info(f"{sequence}: weak texture ({keypoints} SIFT keypoints per image at the default "
+                     f"threshold), extracting with peak threshold {threshold:.4g}")
+        groups[sequence] = CameraGroup(rows.image.tolist(), camera, threshold,
+                                       mask_for(ctx, sequence, bool((rows.fps > 0).any())))
+        if camera["fixed"]:
+            fixed.append(sequence)
+    return groups, fixed
+
+
 def run(ctx: Context) -> None:
     section = ctx.section
     ws = ctx.workspace.root
@@ -151,23 +171,14 @@ def run(ctx: Context) -> None:
         raise UserError(f"only {len(frames)} frames were sampled: the reconstruction needs at least 3")
     out = ctx.output("sfm", directory=True)
     database = out / "database.db"
-    options = extraction_options(section["max_image_size"], section["max_num_features"])
-    fixed, thresholds = set(), {}
+    groups, fixed_groups = camera_groups(ctx, frames, out)
+    thresholds = {sequence: group.peak_threshold for sequence, group in groups.items()}
+    # SIFT on every core, the database's ids in the groups' order: the same rows as one thread gives
+    register_in_order(database, ws, list(groups.values()), section["max_num_features"])
     with ctx.watch("features", len(frames), lambda: sqlite_rows(database, "keypoints"), unit="image"):
-        for sequence, rows in frames.groupby("sequence", sort=False):
-            camera = camera_for(rows, section["camera_model"], section["known_intrinsics"])
-            is_video = bool((rows.fps > 0).any())
-            threshold, keypoints = choose_peak_threshold(ws, rows.image.tolist(), camera, options,
-                                                         section["min_keypoints"], out)
-            if threshold != options.sift.peak_threshold:
-                log.info(f"{sequence}: weak texture ({keypoints} SIFT keypoints per image at the default "
-                         f"threshold), extracting with peak threshold {threshold:.4g}")
-            thresholds[sequence] = threshold
-            group_options = extraction_options(section["max_image_size"], section["max_num_features"], threshold)
-            extract_camera_group(database, ws, rows.image.tolist(), camera, group_options,
-                                 mask_for(ctx, sequence, is_video))
-            if camera["fixed"]:
-                fixed.add(_camera_id_of(database, rows.image.iloc[0]))
+        extract_registered(database, ws, list(groups.values()), section["max_image_size"],
+                           section["max_num_features"], num_threads=-1)
+    fixed = {_camera_id_of(database, groups[sequence].names[0]) for sequence in fixed_groups}
     pairs = len(frames) * (len(frames) - 1) // 2 if choose_matcher(section, frames) == "exhaustive" else None
     with ctx.watch("matching", pairs, lambda: sqlite_rows(database, "two_view_geometries"), unit="pair"):
         matcher = match(ctx, database, frames, out)
