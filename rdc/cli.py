@@ -225,10 +225,16 @@ def _cmd_synth(args) -> int:
 def _cmd_demo(args) -> int:
     from rdc.demo import run_demo
 
-    result = run_demo(Path(args.out), seed=args.seed)
-    page = _write_report(Path(args.out) / "workspace", [Path(args.out) / "report"])
-    print((Path(args.out) / "demo_report.md").read_text())
-    print(f"reports: {Path(args.out) / 'demo_report.md'}, {Path(args.out) / 'report' / 'summary.md'}, {page}")
+    from rdc.log import log_file_path, markdown_as_text, text_table
+
+    out = Path(args.out)
+    result = run_demo(out, seed=args.seed)
+    page = _write_report(out / "workspace", [out / "report"])
+    print(text_table([("step", "result", "time"), *result["steps"]]) + "\n")
+    print(markdown_as_text((out / "demo_report.md").read_text()))
+    print(text_table([("report", str(page) if page else "not written (see the log)"),
+                      ("against the truth", str(out / "demo_report.md")),
+                      ("evaluation", str(out / "report" / "summary.md")), ("log", str(log_file_path() or "none"))]))
     return 0 if result else 1
 
 

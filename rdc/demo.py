@@ -65,17 +65,23 @@ def pose_table(output: Path, truth: Path, sequences: list[str]) -> dict:
 def run_demo(out: Path, seed: int = 3) -> dict:
     from rdc.config import load_config
     from rdc.eval.report import evaluate
+    from rdc.log import log_file_path
     from rdc.pipeline import Pipeline
+    from rdc.preflight import preflight
     from rdc.steps import ALL_STEPS
     from rdc.synth.generate import generate
 
     out = Path(out)
     started = time.perf_counter()
+    log.info(f"log: {log_file_path() or 'none'}")
     if not (out / "scene.yaml").is_file():
         log.info(f"generating the small synthetic scene in {out}")
-        log.info(generate(out, preset="small", seed=seed))
+        # rdc synth's summary ends with the command to run next: the demo runs it itself
+        log.info(generate(out, preset="small", seed=seed).rsplit("; next: ", 1)[0])
     config = load_config(out / "scene.yaml")
-    Pipeline(config, ALL_STEPS).run()
+    estimate = preflight(config, quiet=True).estimate  # logs `check: ...` with the run's time to expect
+    pipeline = Pipeline(config, ALL_STEPS)
+    pipeline.run(estimate=estimate.get("steps_s"))
     output, truth = Path(config["output"]), out / "truth"
     frames = [line.split()[0].removesuffix(".jpg") for line in (output / "test_files.txt").read_text().splitlines()]
     predictions = write_reference_predictions(output, truth, frames, out / "predictions")
@@ -83,7 +89,7 @@ def run_demo(out: Path, seed: int = 3) -> dict:
     depth = compare_folders(Path(config["workspace"]) / "depth", truth)
     poses = pose_table(output, truth, [s for s in depth if s != "all"])
     result = {"ground_truth": depth, "poses": poses, "evaluation": summary,
-              "wall_time_s": time.perf_counter() - started}
+              "wall_time_s": time.perf_counter() - started, "steps": pipeline.outcomes}
     (out / "demo_report.json").write_text(json.dumps(result, indent=2, default=float))
     (out / "demo_report.md").write_text(demo_markdown(result))
     return result

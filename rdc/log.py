@@ -78,6 +78,28 @@ def text_table(rows: list[tuple], indent: str = "") -> str:
     return "\n".join(indent + "  ".join(f"{cell:<{w}}" for cell, w in zip(row, widths)).rstrip() for row in rows)
 
 
+def markdown_as_text(markdown: str) -> str:
+    """Markdown for a terminal: its tables as aligned columns (text_table), `#` titles and `**` marks
+    dropped, the rest as written."""
+    out, table = [], []
+
+    def flush() -> None:
+        if table:
+            out.append(text_table(table, indent="  "))
+            table.clear()
+
+    for line in markdown.splitlines():
+        if line.startswith("|"):
+            cells = tuple(cell.strip() for cell in line.strip().strip("|").split("|"))
+            if not all(set(cell) <= set("-: ") for cell in cells):
+                table.append(cells)
+            continue
+        flush()
+        out.append(line.lstrip("#").strip().replace("**", "") if line.startswith("#") else line.replace("**", ""))
+    flush()
+    return "\n".join(out).strip("\n")
+
+
 def labelled(names, values, digits: int = 6) -> str:
     """`fx 499.64, fy 499.64, cx 320, cy 240`: figures with their names (human())."""
     return ", ".join(f"{name} {human(value, digits)}" for name, value in zip(names, values))

@@ -41,7 +41,7 @@ from rdc.io.colmap import (CPU, DEFAULT_PEAK_THRESHOLD, cam_from_world, choose_p
 from rdc.io.colmap import poses_only_model, write_model
 from rdc.io.metadata import read_table
 from rdc.io.video import open_frames
-from rdc.log import human
+from rdc.log import human, labelled
 from rdc.progress import progress
 from rdc.executor import Setup, seed_random_generators
 from rdc.step import Context, Step, unit_key
@@ -278,8 +278,9 @@ def refine_video_camera(camera: CameraModel, observations: ObservationLog, poses
     colmap_camera = refined.to_pycolmap()
     for name, pose, xy, xyz in observations:
         poses[name] = refine_pose(colmap_camera, pose, xy, xyz)
-    log.info(f"camera refined on {len(sample)} frames: {human(list(camera.params), 6)} -> "
-             f"{human(list(refined.params), 6)}")
+    changes = (f"{human(before, 6)} -> {human(after, 6)}" for before, after in zip(camera.params, refined.params))
+    log.info(f"camera refined on {len(sample)} frames ({refined.model}): "
+             f"{labelled(colmap_camera.params_info.split(', '), changes)}")
     return refined
 
 
