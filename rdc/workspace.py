@@ -176,3 +176,16 @@ class StagedFolder:
             if not (self.folder / entry.name).exists():
                 os.replace(entry, self.folder / entry.name)
         remove_path(self.previous)
+
+
+def sampled_videos_digest(workspace_root: Path) -> str:
+    """Content digest of the metadata of the videos the frame sampling used (all of them before the
+    first sampling): what the SfM depends on, so that adding a video does not redo it."""
+    root = Path(workspace_root)
+    used = root / "sampling" / "videos.txt"
+    if used.is_file():
+        videos = used.read_text().split()
+    else:
+        videos = sorted(p.parent.name for p in (root / "videos").glob("*/metadata.csv"))
+    parts = [f"{v}:{digest(root / 'videos' / v / 'metadata.csv')}" for v in videos]
+    return hashlib.blake2b("\n".join(parts).encode(), digest_size=16).hexdigest()

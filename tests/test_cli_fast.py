@@ -108,3 +108,15 @@ def test_status_of_a_fresh_workspace(scene):
     lines = result.stdout.splitlines()
     assert len(lines) == 14 and all(line.split()[1] == "pending" for line in lines)
     assert not (Path(scene).parent / "workspace").exists()  # status writes nothing either
+
+
+def test_a_partial_read_digest_is_imported_from_where_it_is_defined(tmp_path):
+    """sfm's partial read of videos/ (sampled_videos_digest, re-exported by rdc.io.metadata): the status
+    of a done workspace computes it without importing pandas or scipy."""
+    code = ("import json, sys\nfrom rdc.steps.catalog import light_steps\n"
+            "sfm = next(s for s in light_steps() if s.name == 'sfm')\n"
+            f"sfm.partial_reads[0][1]({str(tmp_path)!r})\n"
+            f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout) == []

@@ -15,6 +15,7 @@ import pandas as pd
 from rdc.errors import UserError
 from rdc.geometry.attitude import world_from_cam_wxyz
 from rdc.io.geo import north_bearing_deg, projected_to_wgs84, wgs84_to_projected
+from rdc.workspace import sampled_videos_digest  # noqa: F401 (the steps import it from here)
 
 log = logging.getLogger("rdc.io.metadata")
 
@@ -251,20 +252,3 @@ def read_tables(workspace: Path, folders=("pictures", "videos")) -> pd.DataFrame
     """Every `<folder>/<sequence>/metadata.csv` of the workspace in one table (empty if none)."""
     tables = [read_table(p) for folder in folders for p in sorted((Path(workspace) / folder).glob("*/metadata.csv"))]
     return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=COLUMNS)
-
-
-def sampled_videos_digest(workspace_root: Path) -> str:
-    """Content digest of the metadata of the videos the frame sampling used (all of them before the
-    first sampling): what the SfM depends on, so that adding a video does not redo it."""
-    import hashlib
-
-    from rdc.workspace import digest
-
-    root = Path(workspace_root)
-    used = root / "sampling" / "videos.txt"
-    if used.is_file():
-        videos = used.read_text().split()
-    else:
-        videos = sorted(p.parent.name for p in (root / "videos").glob("*/metadata.csv"))
-    parts = [f"{v}:{digest(root / 'videos' / v / 'metadata.csv')}" for v in videos]
-    return hashlib.blake2b("\n".join(parts).encode(), digest_size=16).hexdigest()

@@ -13,6 +13,7 @@ from __future__ import annotations
 import ast
 import difflib
 import importlib
+import importlib.util
 from functools import lru_cache
 from pathlib import Path
 
@@ -63,6 +64,20 @@ def _imported_from(tree: ast.Module, name: str) -> str | None:
     return None
 
 
+def _defining_module(module: str, name: str) -> str:
+    """The module that defines `name`, following `from X import name` re-exports (rdc's own modules
+    only): the digest of a partial read is then imported without its re-exporter's libraries."""
+    for _ in range(5):
+        spec = importlib.util.find_spec(module) if module.startswith("rdc.") else None
+        if spec is None or not spec.origin or not spec.origin.endswith(".py"):
+            return module
+        source = _imported_from(ast.parse(Path(spec.origin).read_text()), name)
+        if source is None:
+            return module
+        module = source
+    return module
+
+
 def _partial_reads(value: ast.expr, tree: ast.Module) -> tuple:
     reads = []
     for element in value.elts:
@@ -70,7 +85,7 @@ def _partial_reads(value: ast.expr, tree: ast.Module) -> tuple:
         source = _imported_from(tree, function.id)
         if source is None:
             raise ValueError(f"{function.id} is not imported by name")
-        reads.append((ast.literal_eval(artifact), _Deferred(source, function.id)))
+        reads.append((ast.literal_eval(artifact), _Deferred(_defining_module(source, function.id), function.id)))
     return tuple(reads)
 
 
