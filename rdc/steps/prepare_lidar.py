@@ -1,9 +1,13 @@
-"""prepare_lidar: read every cloud in Lidar/, shift by one float64 centroid, clean, align, merge.
+"""prepare_lidar: read every cloud in Lidar/, shift by one float64 origin, clean, align, merge.
+
+The origin of the local frame (rdc.io.local_frame) is the scans' centroid rounded to 10 m, or the origin
+of this workspace's previous run while the new scans' centroid stays within 1 km of it: a new or
+re-cleaned scan keeps the frame, and the photos, videos, SfM and localization stay done.
 
 Scanner positions (rdc.io.scan_origins: E57 poses, PCD viewpoints, the config, a trajectory with the
 points' times) travel with the points as cloud.ply's sensor_x/y/z properties.
 
-Writes `centroid.txt` (x y z of the shift, metres, in the input's CRS) and `lidar/`:
+Writes `centroid.txt` (x y z of the origin, metres, in the input's CRS) and `lidar/`:
 cloud.ply (merged, float32, local frame), scans/<name>.ply, scan_transforms/<name>.txt (4x4,
 local frame, merged_from_scan), scans.mlp (MeshLab project of the scans), summary.json.
 """
@@ -18,6 +22,7 @@ import numpy as np
 from rdc.errors import UserError
 from rdc.geometry.cloud_ops import median_spacing, multiscale_icp, outlier_mask, voxel_subsample_index
 from rdc.io import scan_origins
+from rdc.io.local_frame import ORIGIN_FILE, choose_origin, read_origin
 from rdc.io.meshlab import write_mlp
 from rdc.io.pointcloud import (CLOUD_SUFFIXES, PointCloud, find_clouds, read_point_cloud, suspected_unit,
                                write_cloud_ply)
@@ -101,9 +106,12 @@ def run(ctx: Context) -> None:
     for name in set(section["sensor_positions"]) - {p.name for p in paths}:
         raise UserError(f"prepare_lidar.sensor_positions: '{name}' is not a cloud of {ctx.input('Lidar')} "
                         f"(found: {', '.join(p.name for p in paths)})")
-    centroid = compute_centroid(clouds)
-    np.savetxt(ctx.output("centroid.txt"), centroid[None], fmt="%.6f",
-               header="centroid of the input clouds (x y z, CRS units); local = original - centroid")
+    scans_centroid = compute_centroid(clouds)
+    centroid = choose_origin(scans_centroid, read_origin(ctx.read(ORIGIN_FILE)))  # the local frame's origin
+    log.info(f"origin of the local frame: {' '.join(f'{v:.3f}' for v in centroid)} (the scans' centroid is "
+             f"{np.linalg.norm(scans_centroid - centroid):.2f} m from it)")
+    np.savetxt(ctx.output(ORIGIN_FILE), centroid[None], fmt="%.6f",
+               header="origin of the local frame (x y z, CRS units; rdc.io.local_frame); local = original - centroid")
 
     out = ctx.output("lidar", directory=True)
     (out / "scans").mkdir()
@@ -149,6 +157,7 @@ def run(ctx: Context) -> None:
         raise UserError("every point was removed by the cleaning: lower outlier_std_ratio's strictness")
     write_cloud_ply(out / "cloud.ply", merged)
     summary = summarize(merged, centroid)
+    summary["scans_centroid"] = scans_centroid.tolist()
     summary["files"] = files
     summary["points_with_sensor_position"] = (int(np.isfinite(merged.sensor).all(axis=1).sum())
                                               if merged.sensor is not None else 0)
@@ -183,7 +192,7 @@ def _unique_names(paths) -> list[str]:
 
 STEP = Step(
     name="prepare_lidar",
-    doc="read, shift by a float64 centroid, clean, align and merge the point clouds of Lidar/",
+    doc="read, shift to the local frame's origin (float64), clean, align and merge the point clouds of Lidar/",
     run=run,
     config_keys=("prepare_lidar", "lidar"),
     inputs=("Lidar",),

@@ -20,6 +20,7 @@ from rdc.errors import UserError
 from rdc.io.cameras import known_camera_columns
 from rdc.io.exif import decoded_size, read_exif
 from rdc.io.layout import RAW_SUFFIXES, check_unique_sequences, find_groups, group_source
+from rdc.io.local_frame import origin_digest
 from rdc.io.metadata import attitude_wxyz, local_positions, write_table
 from rdc.step import Context, Step
 
@@ -128,5 +129,7 @@ STEP = Step(
     config_keys=("crs",),
     inputs=("Pictures",),
     reads=("centroid.txt",),
+    # its content only: prepare_lidar rerun for a new scan keeps the origin (rdc.io.local_frame)
+    partial_reads=(("centroid.txt", origin_digest),),
     writes=("pictures",),
 )

@@ -18,6 +18,7 @@ from rdc.config import section_hash
 from rdc.io.cameras import known_camera_columns
 from rdc.io.metadata import read_user_metadata, write_table
 from rdc.io.layout import check_unique_sequences, find_videos
+from rdc.io.local_frame import origin_digest
 from rdc.io.video import VIDEO_SUFFIXES, extract_frames, frame_name, probe, write_decoding
 from rdc.step import Context, Step, unit_key
 from rdc.workspace import digest
@@ -114,5 +115,7 @@ STEP = Step(
     config_keys=("prepare_videos", "crs"),
     inputs=("Videos",),
     reads=("centroid.txt",),
+    # its content only: prepare_lidar rerun for a new scan keeps the origin (rdc.io.local_frame)
+    partial_reads=(("centroid.txt", origin_digest),),
     writes=("videos",),
 )
