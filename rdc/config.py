@@ -160,6 +160,11 @@ SCHEMA: dict[str, Any] = {
         "verify_min_inliers": _opt(20, int, "photo-to-scan correspondences (PnP inliers) a photo needs to count",
                                    min=6),
         "pnp_max_error_px": _opt(3.0, float, "RANSAC threshold of the photo-to-scan poses", min=0.1),
+        "image_poses": _opt(True, bool, "after the similarity, pose every registered image against the scan "
+                            "on its own (an image the scan does not confirm gets no ground truth; video "
+                            "frames follow the confirmed frames of their video); false: the similarity alone"),
+        "image_min_held_out": _opt(5, int, "held-out correspondences (never fitted) an image needs to be "
+                                   "confirmed against the scan", min=1),
         "icp_min_points": _opt(500, int, "the ICP runs only when the reconstruction has this many reliable "
                                "points (fewer: the photos alone register it)", min=20),
         "initial_distance_m": _opt(2.0, float, "first ICP correspondence distance (georegistration error)",

@@ -15,7 +15,7 @@ import yaml
 
 from icl_scene import FX, FY, build_icl_scene, sensor_depth_m
 from rdc.config import load_config
-from rdc.geometry.poses import rotation_angle_deg
+from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_angle_deg
 from rdc.geometry.sim3 import Sim3
 from rdc.pipeline import Pipeline
 
@@ -101,6 +101,73 @@ def test_registration_matches_each_frames_own_depth_registration(icl_run, capsys
         assert center_m < 0.015 and angle < 0.3
     camera = next(iter(model.cameras.values()))
     assert np.allclose(camera.params, [FX, FY, 320.0, 240.0])  # camera.yaml, fixed: never refined
+
+
+def _reference_pose(truth: dict, name: str, centroid: np.ndarray) -> np.ndarray:
+    reference = truth["world_from_cam"][int(Path(name).stem)]
+    return cam_from_world_matrix(reference[:3, :3], reference[:3, 3] - centroid)
+
+
+def test_every_photo_is_posed_against_the_scan_and_confirmed(icl_run, capsys):
+    """register_lidar's per-image poses (image_poses.json): each photo confirmed by correspondences
+    it was not fitted on, its pose (the scan's own or the similarity's, whichever explains them)
+    near its depth's registration, and the export's poses are those."""
+    root, truth, _ = icl_run
+    ws = root / "workspace"
+    centroid = np.array(json.loads((ws / "lidar" / "summary.json").read_text())["centroid"])
+    images = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
+    assert len(images) >= 4 and all(entry["status"] == "confirmed" for entry in images.values()), images
+    for name, entry in sorted(images.items()):
+        pose, reference = np.asarray(entry["cam_from_lidar"]), _reference_pose(truth, name, centroid)
+        center_mm = 1000 * np.linalg.norm(camera_center(pose) - camera_center(reference))
+        angle = rotation_angle_deg(pose[:, :3], reference[:, :3])
+        with capsys.disabled():
+            print(f"\nicl-nuim {name} posed against the scan ({entry['pose_from']}'s pose): {center_mm:.1f} mm, "
+                  f"{angle:.3f} deg from its depth's registration; held-out correspondences "
+                  f"{entry['held_out_agree']:.0%} within 3 px ({entry['start_agree']:.0%} at the similarity's)")
+        assert center_mm < 10 and angle < 0.3  # measured 4.4-7.4 mm, 0.06-0.21 deg
+    dataset = yaml.safe_load((root / "output" / "dataset.yaml").read_text())
+    assert dataset["registration"]["images"]["confirmed"] == len(images)
+    assert dataset["registration"]["images"]["unconfirmed_without_ground_truth"] == []
+
+
+def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
+    """A frame left out of the scan, its reference pose moved 5 cm and turned 1 deg, posed against
+    the scan from there: back to about the similarity's own distance from the reference."""
+    from scipy.spatial.transform import Rotation
+
+    from rdc.geometry import image_poses
+    from rdc.geometry import image_to_scan as its
+    from rdc.geometry.camera import CameraModel
+    from rdc.io.pointcloud import read_point_cloud
+    from rdc.steps.register_lidar import image_options
+    from rdc.config import SCHEMA
+
+    root, truth, _ = icl_run
+    ws = root / "workspace"
+    centroid = np.array(json.loads((ws / "lidar" / "summary.json").read_text())["centroid"])
+    cloud = read_point_cloud(ws / "lidar" / "cloud.ply")
+    spacing = json.loads((ws / "lidar" / "summary.json").read_text())["median_spacing_m"]
+    options = image_options({key: option.default for key, option in SCHEMA["register_lidar"].items()})
+    model = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
+    turn = Rotation.from_rotvec(np.radians(1.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
+    for frame in truth["test_frames"]:
+        image = model.find_image_with_name(f"pictures/room/{frame}.png")
+        if image is None:
+            continue
+        reference = _reference_pose(truth, image.name, centroid)
+        moved = cam_from_world_matrix(reference[:, :3].T @ turn, camera_center(reference) + [0.03, -0.04, 0.0])
+        photo = its.load_photo(ws / image.name, image.name, CameraModel.from_pycolmap(image.camera), moved)
+        posed = image_poses.pose_image(photo, (cloud.xyz, cloud.rgb, spacing), moved, options)
+        pose = np.asarray(posed.cam_from_lidar)
+        center_mm = 1000 * np.linalg.norm(camera_center(pose) - camera_center(reference))
+        angle = rotation_angle_deg(pose[:, :3], reference[:, :3])
+        with capsys.disabled():
+            print(f"\nicl-nuim frame {frame} moved 5 cm / 1 deg, posed against the scan: {center_mm:.1f} mm, "
+                  f"{angle:.3f} deg from its depth's registration ({posed.held_out_agree:.0%} of the held-out "
+                  f"correspondences within 3 px, {posed.start_agree:.0%} at the moved pose)")
+        assert posed.status == "confirmed" and posed.pose_from == "scan"
+        assert center_mm < 10 and angle < 0.3  # measured 5.2-7.0 mm, 0.16-0.21 deg (the similarity: 6.9-7.4)
 
 
 def test_a_wrong_manual_registration_stops_the_run(icl_run, tmp_path):

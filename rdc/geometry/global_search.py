@@ -165,6 +165,14 @@ def _icp_hypothesis(matrix, source_xyz, target, section, spacing):
     return refined, details["icp"][-1]["fitness"]
 
 
+class SearchFailed(UserError):
+    """No hypothesis the photos confirm; `tried` holds the photos and the hypotheses judged."""
+
+    def __init__(self, message: str, tried: dict):
+        super().__init__(message)
+        self.tried = tried
+
+
 def global_registration(source_xyz, source_ups, target, section, spacing, photos, scan, options):
     """No GPS: hypotheses for every pair of up directions, judged by a few photos against the scan
     rendered where each hypothesis puts them; the best `global_refined` go through the ICP (where the
@@ -195,8 +203,8 @@ def global_registration(source_xyz, source_ups, target, section, spacing, photos
     judged.sort(key=key, reverse=True)
     best = judged[0]
     if best["photos_posed"] == 0:
-        raise UserError("the global registration failed: no photo matches the scan rendered at any hypothesis; "
-                        "give register_lidar.manual_matrix (see registration/aligned.mlp)")
+        raise SearchFailed("the global registration failed: no photo matches the scan rendered at any of the "
+                           f"{len(judged)} hypotheses", {"photos": list(scouts), "hypotheses": judged})
     rival = next((h for h in judged[1:] if not _same_registration(h["matrix"], best["matrix"], source_xyz)), None)
     report = {"hypotheses": len(judged), "best": {k: v for k, v in best.items() if k != "matrix"},
               "second_distinct": {k: v for k, v in rival.items() if k != "matrix"} if rival else None,

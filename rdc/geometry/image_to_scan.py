@@ -130,6 +130,7 @@ def pose_from_correspondences(points2D, points3D, camera: CameraModel, max_error
     options.ransac.max_error = max_error_px
     options.ransac.min_inlier_ratio = 0.05
     options.ransac.max_num_trials = 5000
+    options.ransac.random_seed = 0  # COLMAP seeds from the clock otherwise: the same pose every run
     refinement = pycolmap.AbsolutePoseRefinementOptions()
     refinement.refine_focal_length = False
     refinement.refine_extra_params = False
@@ -221,14 +222,19 @@ def reprojection_errors(photo: Photo, evidence: PhotoEvidence, lidar_from_model:
 
 
 def similarity_from_poses(photos: dict[str, Photo], evidence: list[PhotoEvidence]) -> Sim3 | None:
-    """lidar_from_model from photos posed alone: the mean of their rotations, then the scale and the
-    translation that best fit their camera centres (two spread-out photos are enough)."""
+    """lidar_from_model from photos posed alone (two spread-out photos are enough)."""
     posed = [e for e in evidence if e.cam_from_lidar is not None]
-    if len(posed) < 2:
+    return similarity_between_poses([photos[e.name].cam_from_model for e in posed], [e.cam_from_lidar for e in posed])
+
+
+def similarity_between_poses(cam_from_model: list[np.ndarray], cam_from_lidar: list[np.ndarray]) -> Sim3 | None:
+    """lidar_from_model taking each camera's model pose onto its lidar pose: the mean of the
+    rotations, then the scale and the translation that best fit the camera centres."""
+    if len(cam_from_lidar) < 2:
         return None
-    model_centers = np.array([_center(photos[e.name].cam_from_model) for e in posed])
-    lidar_centers = np.array([_center(e.cam_from_lidar) for e in posed])
-    u, _, vt = np.linalg.svd(sum(e.cam_from_lidar[:, :3].T @ photos[e.name].cam_from_model[:, :3] for e in posed))
+    model_centers = np.array([_center(pose) for pose in cam_from_model])
+    lidar_centers = np.array([_center(pose) for pose in cam_from_lidar])
+    u, _, vt = np.linalg.svd(sum(lidar[:, :3].T @ model[:, :3] for model, lidar in zip(cam_from_model, cam_from_lidar)))
     rotation = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
     model_offsets = (model_centers - model_centers.mean(axis=0)) @ rotation.T
     lidar_offsets = lidar_centers - lidar_centers.mean(axis=0)

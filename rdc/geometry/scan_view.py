@@ -21,6 +21,7 @@ class ScanView:
     depth_m: np.ndarray  # (H, W) float32, z in the camera frame; inf where no point landed
     cam_from_world: np.ndarray  # 3x4
     camera: CameraModel
+    winner: np.ndarray | None = None  # (H, W) int64: index of the scan point seen at each pixel, -1 where none
 
     @property
     def covered(self) -> float:
@@ -138,4 +139,4 @@ def render_scan(xyz: np.ndarray, rgb: np.ndarray, camera: CameraModel, cam_from_
     image = np.full((camera.height, camera.width, 3), 127, np.uint8)
     hit = winner >= 0
     image[hit] = np.clip(rgb[winner[hit]] * 255.0, 0, 255).astype(np.uint8)
-    return ScanView(image, zbuffer, np.asarray(cam_from_world, float)[:3], camera)
+    return ScanView(image, zbuffer, np.asarray(cam_from_world, float)[:3], camera, winner)

@@ -51,6 +51,11 @@ def registration_block(report: dict) -> dict:
         block.update(photos_confirmed=verdict.get("photos_confirmed"), photos_checked=verdict.get("photos_checked"),
                      photos_with_evidence=verdict.get("photos_with_evidence"),
                      median_error_px=_number(verdict.get("median_error_px"), 4))
+    images = report.get("images")
+    if images:  # every image posed against the scan on its own (register_lidar.image_poses)
+        block["images"] = {"posed_against_the_scan": images["images"], "confirmed": images["confirmed"],
+                           "held_out_error_px_median": _number(images.get("held_out_error_px_median"), 4),
+                           "unconfirmed_without_ground_truth": sorted(images.get("unconfirmed", {}))}
     return block
 
 

@@ -156,3 +156,30 @@ def json_default(value):
     if isinstance(value, np.generic):
         return value.item()
     raise TypeError(f"not JSON serializable: {type(value)}")
+
+
+def write_image_overlays(folder: Path, root: Path, reconstruction: pycolmap.Reconstruction, images: list,
+                         scan: tuple, sim: Sim3) -> None:
+    """Photo | scan rendered at its pose | blend for the images posed against the scan: the worst,
+    median and best confirmed (by the held-out correspondences' agreement) and up to three that
+    were not confirmed, at the pose they were judged at (their own, else the similarity's)."""
+    confirmed = sorted((p for p in images if p.status == "confirmed"), key=lambda p: p.held_out_agree)
+    picks = [confirmed[0], confirmed[len(confirmed) // 2], confirmed[-1]] if confirmed else []
+    picks += [p for p in images if p.status != "confirmed"][:3]
+    folder.mkdir(parents=True, exist_ok=True)
+    xyz, rgb, spacing = scan
+    for rank, posed in enumerate({p.name: p for p in picks}.values()):
+        image = reconstruction.find_image_with_name(posed.name)
+        camera, _ = its.scaled_camera(CameraModel.from_pycolmap(image.camera))
+        pose = np.asarray(posed.cam_from_lidar) if posed.cam_from_lidar is not None else \
+            sim.transform_cam_from_world(np.asarray(image.cam_from_world().matrix()))
+        gray = cv2.imread(str(Path(root) / posed.name), cv2.IMREAD_GRAYSCALE)
+        if gray is None:
+            continue
+        gray = cv2.cvtColor(cv2.resize(gray, (camera.width, camera.height), interpolation=cv2.INTER_AREA),
+                            cv2.COLOR_GRAY2RGB)
+        view = render_scan(xyz, rgb, camera, pose, spacing)
+        blend = (0.5 * gray + 0.5 * view.image).astype(np.uint8)
+        label = "confirmed" if posed.status == "confirmed" else "not_confirmed"
+        cv2.imwrite(str(folder / f"image_{rank}_{label}_{Path(posed.name).stem}.jpg"),
+                    np.hstack([gray, view.image, blend])[:, :, ::-1])

@@ -33,10 +33,11 @@ from rdc.formats.flow_files import export_flow, flow_bytes
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.sim3 import Sim3
 from rdc.io.cameras import read_camera_yaml, write_camera_yaml
-from rdc.io.colmap import model_poses, photo_groups
+from rdc.io.colmap import photo_groups
 from rdc.io.dataset_yaml import FILE as DATASET_YAML, describe, write_dataset_yaml
 from rdc.io.metadata import read_table
 from rdc.io.poses import write_poses_txt
+from rdc.io.scan_poses import ScanPoses
 from rdc.io.video import VideoWriter
 from rdc.io.undistort import undistort_sequence
 from rdc.io.visualize import depth_range, grid_frame, min_pool_depth, read_rgb, resized_camera
@@ -159,7 +160,7 @@ def export_sequence(target: Path, names: list[str], images: list[Path], poses: l
     return len(rendered)
 
 
-def video_sequences(ctx: Context, lidar_from_model: Sim3) -> list[dict]:
+def video_sequences(ctx: Context, scan_poses: ScanPoses) -> list[dict]:
     """export_sequence's arguments for every localized video."""
     ws, sequences = ctx.workspace.root, []
     for video_dir in sorted(p for p in ctx.read("trajectories").iterdir() if (p / "model").is_dir()):
@@ -168,23 +169,24 @@ def video_sequences(ctx: Context, lidar_from_model: Sim3) -> list[dict]:
         frames = pd.read_csv(video_dir / "poses.csv", dtype={"name": str})
         reconstruction = pycolmap.Reconstruction(str(video_dir / "model"))
         camera = CameraModel.from_pycolmap(next(iter(reconstruction.cameras.values())))
-        raw = model_poses(reconstruction)
-        poses = [lidar_from_model.transform_cam_from_world(raw[image]) if image in raw else None
-                 for image in table.image]
+        in_scan = scan_poses.of_model(reconstruction, video=True)
+        poses = [in_scan.get(image) for image in table.image]
         sequences.append(dict(name=video, names=table.name.tolist(), images=[ws / i for i in table.image],
                               poses=poses, camera=camera, depth_dir=ctx.read("depth") / video, table=table,
                               status=frames.status.to_numpy(), fps=video_fps(table)))
     return sequences
 
 
-def photo_sequences(ctx: Context, model: pycolmap.Reconstruction, lidar_from_model: Sim3) -> list[dict]:
-    """export_sequence's arguments for every photo group of the model."""
-    ws, all_poses = ctx.workspace.root, model_poses(model)
+def photo_sequences(ctx: Context, model: pycolmap.Reconstruction, scan_poses: ScanPoses) -> list[dict]:
+    """export_sequence's arguments for every photo group of the model, without the photos that
+    register_lidar could not confirm against the scan (dataset.yaml names them)."""
+    ws, all_poses = ctx.workspace.root, scan_poses.of_model(model, video=False)
+    groups = {group: [n for n in names if n in all_poses] for group, names in photo_groups(model).items()}
     return [dict(name=group, names=[Path(n).stem for n in names], images=[ws / n for n in names],
-                 poses=[lidar_from_model.transform_cam_from_world(all_poses[n]) for n in names],
+                 poses=[all_poses[n] for n in names],
                  camera=CameraModel.from_pycolmap(model.find_image_with_name(names[0]).camera),
                  depth_dir=ctx.read("depth") / group, table=None, status=None, fps=PHOTO_VIDEO_FPS)
-            for group, names in photo_groups(model).items()]
+            for group, names in groups.items() if names]
 
 
 def estimated_bytes(sequence: dict, section: dict) -> int:
@@ -222,12 +224,13 @@ def _export_unit(_, unit) -> tuple[str, int]:
 
 
 def run(ctx: Context) -> None:
-    lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
+    scan_poses = ScanPoses(ctx.read("registration"))
+    lidar_from_model = scan_poses.lidar_from_model
     out = ctx.output("export", directory=True)
     output = Path(ctx.config["output"])
     output.mkdir(parents=True, exist_ok=True)
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
-    sequences = video_sequences(ctx, lidar_from_model) + photo_sequences(ctx, model, lidar_from_model)
+    sequences = video_sequences(ctx, scan_poses) + photo_sequences(ctx, model, scan_poses)
     names = [s["name"] for s in sequences]
     clash = next((n for n in names if names.count(n) > 1), None)
     if clash:

@@ -29,14 +29,19 @@ import open3d as o3d
 import pycolmap
 
 from rdc.errors import UserError
+from rdc.executor import Setup
+from rdc.geometry import image_poses
+from rdc.geometry import image_to_scan as its
+from rdc.geometry.camera import CameraModel
 from rdc.geometry.cloud_ops import median_spacing, to_open3d
-from rdc.geometry.global_search import camera_ups, global_registration
+from rdc.geometry.global_search import SearchFailed, camera_ups, global_registration
 from rdc.geometry.scan_registration import choose, quality_report, refine, uncovered_areas
 from rdc.geometry.sim3 import Sim3
 from rdc.io.meshlab import write_mlp
 from rdc.io.pointcloud import read_point_cloud, write_ply
+from rdc.io.scan_poses import IMAGE_POSES
 from rdc.io.registration_files import (json_default, load_photos, model_points, plot_report, read_manual_matrix,
-                                       scan_appearance, write_overlays)
+                                       scan_appearance, write_image_overlays, write_overlays)
 from rdc.step import Context, Step
 from rdc.workspace import remove_path
 
@@ -81,8 +86,12 @@ def run(ctx: Context) -> None:
             report["method"] = "gps + refinement"
         else:
             log.info("no georegistration: searching the registration globally")
-            init, report["global_search"] = global_registration(
-                source_xyz, camera_ups(reconstruction, source_xyz), target, section, spacing, photos, scan, options)
+            try:
+                init, report["global_search"] = global_registration(
+                    source_xyz, camera_ups(reconstruction, source_xyz), target, section, spacing, photos, scan, options)
+            except SearchFailed as failure:
+                raise UserError(f"{failure}; what was tried is in {write_failed_search(ctx, failure.tried)}: give "
+                                "register_lidar.manual_matrix (a 4x4 text file or a MeshLab .mlp)") from None
             report["method"] = "global + refinement"
         results = refine(source_xyz, target, init, section, spacing, photos, scan, options, report)
         for method, transform in list(results.items()):
@@ -100,6 +109,14 @@ def run(ctx: Context) -> None:
         verdict["status"] = "weak"
         verdict["reasons"].append(f"a different registration explains the photos almost as well (margin "
                                   f"{margin:.0%} < {section['global_min_margin']:.0%})")
+    images = pose_images(ctx, reconstruction, scan, Sim3.from_matrix(transform), options) \
+        if section["image_poses"] and scan is not None and fitted else None
+    if images is not None:
+        report["images"] = image_poses.summary(images)
+        report["images"]["carry_a_weak_similarity"] = images_carry(report["images"], options)
+        if verdict["status"] != "strong" and report["images"]["carry_a_weak_similarity"]:
+            transform = refit_to_images(reconstruction, images, transform)
+            report["similarity_refitted_to_the_images"] = True
     quality = quality_report(source_xyz, cloud.xyz, transform, section, spacing)
     holes = uncovered_areas(quality["aligned"], quality["distances"], section["coverage_distance_m"],
                             section["coverage_cell_m"])
@@ -107,19 +124,29 @@ def run(ctx: Context) -> None:
                   uncovered_areas=holes, verdict=verdict, photos=photo_rows)
     out = ctx.output("registration", directory=True)
     write_outputs(ctx, out, transform, report, quality, source_xyz, source_rgb, photos, scan)
+    if images is not None:
+        write_image_poses(out, images, transform)
+        write_image_overlays(out / "overlays", ctx.workspace.root, reconstruction, images, scan,
+                             Sim3.from_matrix(transform))
     if verdict["status"] != "strong":
         message = weak_message(verdict, ctx.read("registration").parent / REJECTED)
-        if not section["accept_weak"]:
+        carried = images is not None and report["images"]["carry_a_weak_similarity"]
+        if not carried and not section["accept_weak"]:
             rejected = ctx.workspace.root / REJECTED
             remove_path(rejected)
             shutil.copytree(out, rejected)
             raise UserError(message.replace(str(ctx.read("registration").parent / REJECTED), str(rejected)))
-        log.warning(message.split(". See")[0] + "; used anyway (register_lidar.accept_weak)")
+        log.warning(message.split(". See")[0] + (
+            f"; but {report['images']['confirmed']} of {report['images']['images']} images are confirmed against the "
+            "scan on their own: the similarity is refitted to them, and only they (and the videos' frames) get "
+            "ground truth" if carried else "; used anyway (register_lidar.accept_weak)"))
     else:
         remove_path(ctx.workspace.root / REJECTED)
     for hole in holes[:10]:
         log.warning(f"seen by the cameras but not scanned: around x={hole['x']:.1f} y={hole['y']:.1f} "
                     f"({hole['far_share']:.0%} of {hole['points']} reconstruction points far from the cloud)")
+    if images is not None:
+        log_image_poses(report["images"])
     ctx.report.update({"method": report["method"], "scale": report["scale"], "verdict": verdict["status"],
                        "photos_confirmed": verdict.get("photos_confirmed"),
                        "median_error_px": verdict.get("median_error_px"),
@@ -130,6 +157,72 @@ def run(ctx: Context) -> None:
 
 
 REJECTED = "registration.rejected"
+
+
+def write_failed_search(ctx: Context, tried: dict) -> Path:
+    """registration.rejected/search.json: the photos that judged and every hypothesis with its
+    matrix, correlation and the photos' matches (the step's own output is never published)."""
+    rejected = ctx.workspace.root / REJECTED
+    remove_path(rejected)
+    rejected.mkdir(parents=True)
+    path = rejected / "search.json"
+    path.write_text(json.dumps(tried, indent=1, default=json_default))
+    return path
+
+
+def pose_images(ctx: Context, reconstruction: pycolmap.Reconstruction, scan: tuple, sim: Sim3,
+                options: dict) -> list[image_poses.ImagePose]:
+    """Every registered image (photos and the videos' SfM frames) posed against the scan on its own,
+    from where the similarity puts it; the images are the executor's units."""
+    units = []
+    for image_id in sorted(reconstruction.reg_image_ids(), key=lambda i: reconstruction.image(i).name):
+        image = reconstruction.image(image_id)
+        cam_from_model = np.asarray(image.cam_from_world().matrix())
+        units.append((ctx.workspace.root / image.name, image.name, CameraModel.from_pycolmap(image.camera),
+                      cam_from_model, sim.transform_cam_from_world(cam_from_model), options))
+    setup = Setup(image_poses.scan_state, scan)
+    results = ctx.executor.map(image_poses.pose_image_unit, units, setup, 1, ordered=True)
+    return list(ctx.progress(results, "images posed against the scan", total=len(units), unit="image"))
+
+
+def refit_to_images(reconstruction: pycolmap.Reconstruction, images: list, transform: np.ndarray) -> np.ndarray:
+    """The similarity that best takes the confirmed images' SfM poses onto their poses against the
+    scan: what places the rest (the SfM points for the occlusion mesh, the videos' frames)."""
+    confirmed = [p for p in images if p.status == "confirmed"]
+    model = [np.asarray(reconstruction.find_image_with_name(p.name).cam_from_world().matrix()) for p in confirmed]
+    sim = its.similarity_between_poses(model, [np.asarray(p.cam_from_lidar) for p in confirmed])
+    if sim is None:
+        return transform
+    log.info(f"the similarity refitted to the {len(confirmed)} images confirmed against the scan")
+    return sim.matrix()
+
+
+def images_carry(summary: dict, options: dict) -> bool:
+    """Whether the images confirmed on their own are enough to go on when the similarity is weak."""
+    return summary["confirmed"] >= max(options["min_photos"], options["min_share"] * summary["images"])
+
+
+def log_image_poses(summary: dict) -> None:
+    log.info(f"{summary['confirmed']} of {summary['images']} images confirmed against the scan on their own, "
+             f"{summary['posed_from_the_scan']} of them better posed by it than by the similarity"
+             + (f" (moved {summary['moved_m_median'] * 1000:.1f} mm, {summary['moved_deg_median']:.3f} deg median; "
+                f"held-out correspondences {summary['held_out_error_px_median']:.2f} px median)"
+                if summary["confirmed"] else ""))
+    unconfirmed = {**summary["unconfirmed"], **summary["without_evidence"]}
+    photos = sorted(name for name in unconfirmed if not name.startswith("videos/"))
+    if photos:
+        names = ", ".join(photos[:5]) + (f" and {len(photos) - 5} more" if len(photos) > 5 else "")
+        log.warning(f"{len(photos)} photos not confirmed against the scan get no ground truth: {names} "
+                    "(registration/image_poses.json says why)")
+    if len(unconfirmed) > len(photos):
+        log.info(f"{len(unconfirmed) - len(photos)} video frames of the SfM not confirmed against the scan: their "
+                 "videos follow the confirmed frames")
+
+
+def write_image_poses(out: Path, images: list, transform: np.ndarray) -> None:
+    (out / IMAGE_POSES).write_text(json.dumps({"lidar_from_model": np.asarray(transform).tolist(),
+                                               "images": {p.name: p.as_dict() for p in images}},
+                                              indent=1, default=json_default))
 
 
 def write_outputs(ctx, out, transform, report, quality, source_xyz, source_rgb, photos, scan) -> None:
@@ -161,7 +254,7 @@ def run_without_lidar(ctx: Context, source_xyz, source_rgb, georegistered: bool)
 def image_options(section: dict) -> dict:
     return {"pnp_max_error_px": section["pnp_max_error_px"], "min_inliers": section["verify_min_inliers"],
             "max_error_px": section["verify_max_error_px"], "min_photos": section["verify_min_photos"],
-            "min_share": section["verify_min_share"]}
+            "min_share": section["verify_min_share"], "min_held_out": section["image_min_held_out"]}
 
 
 STEP = Step(

@@ -41,8 +41,8 @@ from rdc.executor import Setup
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.dense_depth import local_spacing, nearest_point_per_pixel, normals_and_noise, supported_surface
 from rdc.geometry.frustum import PointBlocks, points_in_view, unoccluded
-from rdc.geometry.sim3 import Sim3
-from rdc.io.colmap import model_poses, photo_groups
+from rdc.io.colmap import photo_groups
+from rdc.io.scan_poses import ScanPoses
 from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
 from rdc.step import Context, Step, unit_key
 from rdc.workspace import content_digest
@@ -196,24 +196,25 @@ def _behind_neighbours(depth: np.ndarray, radius_px: int, relative: float) -> tu
         return (depth - nearest) > relative * nearest, nearest
 
 
-def sequences(ctx: Context, lidar_from_model: Sim3):
-    """(sequence, [(frame name, camera, cam_from_world in the cloud frame)]) for videos and photos."""
+def sequences(ctx: Context, scan_poses: ScanPoses):
+    """(sequence, [(frame name, camera, cam_from_world in the cloud frame)]) for videos and photos;
+    an image register_lidar could not confirm against the scan has no frame (no ground truth)."""
     for model_dir in sorted(p / "model" for p in ctx.read("trajectories").iterdir() if (p / "model").is_dir()):
-        yield model_dir.parent.name, _frames(pycolmap.Reconstruction(str(model_dir)), lidar_from_model, None)
+        reconstruction = pycolmap.Reconstruction(str(model_dir))
+        yield model_dir.parent.name, _frames(reconstruction, scan_poses.of_model(reconstruction, video=True), None)
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
+    poses = scan_poses.of_model(model, video=False)
     for group in photo_groups(model):
-        yield group, _frames(model, lidar_from_model, f"pictures/{group}/")
+        yield group, _frames(model, poses, f"pictures/{group}/")
 
 
-def _frames(reconstruction, lidar_from_model: Sim3, prefix: str | None):
-    cameras = {i: CameraModel.from_pycolmap(reconstruction.image(i).camera) for i in reconstruction.reg_image_ids()}
-    poses = model_poses(reconstruction)
+def _frames(reconstruction, poses: dict, prefix: str | None):
     frames = []
     for image_id in reconstruction.reg_image_ids():
-        name = reconstruction.image(image_id).name
-        if prefix is not None and not name.startswith(prefix):
+        image = reconstruction.image(image_id)
+        if (prefix is not None and not image.name.startswith(prefix)) or image.name not in poses:
             continue
-        frames.append((Path(name).stem, cameras[image_id], lidar_from_model.transform_cam_from_world(poses[name])))
+        frames.append((Path(image.name).stem, CameraModel.from_pycolmap(image.camera), poses[image.name]))
     return sorted(frames, key=lambda f: f[0])
 
 
@@ -327,9 +328,8 @@ def render_all(ctx: Context, tasks: list, blocks: PointBlocks, mesh_paths: list[
 
 def run(ctx: Context) -> None:
     section = ctx.section
-    lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
     scratch = ctx.resume_dir()  # frames of an interrupted run with the same inputs are kept
-    all_frames = list(sequences(ctx, lidar_from_model))
+    all_frames = list(sequences(ctx, ScanPoses(ctx.read("registration"))))
     keys, tasks = plan(ctx, scratch, all_frames)
     done = sum(len(frames) for _, frames in all_frames) - len(tasks)
     if done:

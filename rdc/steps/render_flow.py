@@ -26,8 +26,7 @@ from rdc.errors import ConfigError
 from rdc.formats.flow_files import write_sparse
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.flow import b_from_a, rigid_flow
-from rdc.geometry.sim3 import Sim3
-from rdc.io.colmap import model_poses
+from rdc.io.scan_poses import ScanPoses
 from rdc.step import UNIT_KEY, Context, Step, unit_key
 from rdc.workspace import content_digest
 
@@ -45,7 +44,7 @@ def checked_strides(section: dict) -> list[int]:
     return sorted(set(strides))
 
 
-def video_frames(ctx: Context, lidar_from_model: Sim3) -> list[tuple[str, dict]]:
+def video_frames(ctx: Context, scan_poses: ScanPoses) -> list[tuple[str, dict]]:
     """(video, {frame index: (frame name, camera, cam_from_world in the cloud frame)}) of every
     trajectory whose frames have a depth map."""
     out = []
@@ -53,14 +52,13 @@ def video_frames(ctx: Context, lidar_from_model: Sim3) -> list[tuple[str, dict]]
         video = model_dir.parent.name
         depth_dir = ctx.read("depth") / video
         reconstruction = pycolmap.Reconstruction(str(model_dir))
-        poses = model_poses(reconstruction)
+        poses = scan_poses.of_model(reconstruction, video=True)
         frames = {}
         for image_id in reconstruction.reg_image_ids():
             image = reconstruction.image(image_id)
             name = Path(image.name).stem
-            if name.isdigit() and (depth_dir / f"{name}.npy").is_file():
-                camera = CameraModel.from_pycolmap(image.camera)
-                frames[int(name)] = (name, camera, lidar_from_model.transform_cam_from_world(poses[image.name]))
+            if name.isdigit() and image.name in poses and (depth_dir / f"{name}.npy").is_file():
+                frames[int(name)] = (name, CameraModel.from_pycolmap(image.camera), poses[image.name])
         out.append((video, frames))
     return out
 
@@ -108,10 +106,9 @@ def render_sequence(ctx: Context, video: str, frames: dict, strides: list[int], 
 
 def run(ctx: Context) -> None:
     strides = checked_strides(ctx.section)
-    lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
     out = ctx.output("flow", directory=True)
     report = {}
-    for video, frames in video_frames(ctx, lidar_from_model):
+    for video, frames in video_frames(ctx, ScanPoses(ctx.read("registration"))):
         key = sequence_key(ctx, video)
         if ctx.reuse("flow", video, key):
             log.info(f"{video}: flow rendered before from the same depth maps, kept")

@@ -1,0 +1,185 @@
+"""Each image posed against the scan on its own, after the similarity has placed the model (ETH3D
+refines every image against its laser scan; LaMAR renders the scan, matches and poses).
+
+The scan is rendered where the image is thought to be, features are matched between image and
+render inside a window, and each match is lifted to the scan's surface: the image ray meets the
+plane through the scan points splatted around the render's feature (the z-buffer's depth alone is
+the nearest point of a splat, biased towards the camera on slanted surfaces). The pose is fitted by
+RANSAC PnP on four fifths of the correspondences; the other fifth, never fitted, is the evidence:
+its reprojection error under the fitted pose confirms the image or not. Two rounds, the window
+shrinking as the pose improves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from rdc.geometry import image_to_scan as its
+from rdc.geometry.poses import camera_center, rotation_angle_deg
+from rdc.geometry.scan_view import ScanView, render_scan
+
+HELD_OUT_EVERY = 5  # one correspondence in five is never fitted
+
+
+@dataclass
+class ImagePose:
+    name: str
+    status: str  # "confirmed", "unconfirmed" (its evidence disagrees) or "no evidence" (too little)
+    reason: str  # why not confirmed ("" when confirmed)
+    cam_from_lidar: list | None  # 3x4, the pose fitted against the scan (None: no fit)
+    correspondences: int  # matches lifted to the scan, last round
+    inliers: int  # PnP inliers among the fitted four fifths
+    held_out: int  # correspondences never fitted
+    held_out_error_px: float | None  # median reprojection error of those that agree with its pose
+    start_error_px: float | None  # the same under the similarity's pose
+    moved_m: float | None  # camera centre, its pose against the similarity's
+    moved_deg: float | None
+    pose_from: str | None = None  # "scan": fitted against it; "similarity": the similarity's, as good
+    held_out_agree: float | None = None  # share of the held-out correspondences within pnp_max_error_px
+    start_agree: float | None = None  # the same under the similarity's pose
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def lift_to_surface(view: ScanView, xyz: np.ndarray, pixels: np.ndarray, half_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(scan-frame points (M, 3), mask (N,)): where each pixel's ray meets the plane through the scan
+    points seen within `half_px` of it. Pixels near a depth edge or with too few points are dropped."""
+    rotation, translation = view.cam_from_world[:, :3], view.cam_from_world[:, 3]
+    rays = np.asarray(view.camera.to_pycolmap().cam_from_img(np.asarray(pixels, float)))
+    rays = np.concatenate([rays, np.ones((len(rays), 1))], axis=1)
+    height, width = view.winner.shape
+    ij = np.floor(pixels).astype(int)
+    points, ok = np.zeros((len(pixels), 3)), np.zeros(len(pixels), bool)
+    for k, (u, v) in enumerate(ij):
+        if not (0 <= u < width and 0 <= v < height):
+            continue
+        window = view.winner[max(v - half_px, 0):v + half_px + 1, max(u - half_px, 0):u + half_px + 1]
+        index = np.unique(window[window >= 0])
+        if len(index) < 4:
+            continue
+        near = xyz[index] @ rotation.T + translation
+        centre = near.mean(axis=0)
+        _, singular, vt = np.linalg.svd(near - centre, full_matrices=False)
+        normal = vt[2]
+        along = float(normal @ rays[k])
+        if singular[1] < 1e-9 or singular[2] > 0.3 * singular[1] or abs(along) < 1e-6:
+            continue  # a depth edge, a corner or a line of points: no one plane
+        scale = float(normal @ centre) / along
+        if scale <= 0 or not (near[:, 2].min() * 0.97 <= scale <= near[:, 2].max() * 1.03):
+            continue
+        points[k], ok[k] = scale * rays[k], True
+    return (points[ok] - translation) @ rotation, ok
+
+
+def correspondences(photo: its.Photo, scan: tuple, cam_from_lidar: np.ndarray, window_px: float):
+    """(points2D (M, 2) of the photo, points3D (M, 3) of the scan) from the scan rendered at `cam_from_lidar`."""
+    xyz, rgb, spacing_m = scan
+    view = render_scan(xyz, rgb, photo.camera, cam_from_lidar, spacing_m)
+    mask = np.isfinite(view.depth_m).astype(np.uint8) * 255
+    keypoints, descriptors = its.sift(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY), mask=mask)
+    pairs = its.match_near(photo.keypoints, photo.descriptors, keypoints, descriptors, window_px)
+    if not len(pairs):
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    focal = float(photo.camera.calibration_matrix()[0, 0])
+    half = int(np.clip(np.ceil(0.5 * focal * spacing_m / max(np.median(view.depth_m[np.isfinite(view.depth_m)]), 1e-6)), 1, 4)) + 1
+    points3D, lifted = lift_to_surface(view, xyz, keypoints[pairs[:, 1]], half)
+    return photo.keypoints[pairs[:, 0]][lifted], points3D
+
+
+def _errors(photo: its.Photo, cam_from_lidar: np.ndarray, points2D: np.ndarray, points3D: np.ndarray) -> np.ndarray:
+    points_cam = points3D @ cam_from_lidar[:, :3].T + cam_from_lidar[:, 3]
+    errors = np.full(len(points_cam), np.inf)
+    front = points_cam[:, 2] > 1e-6
+    errors[front] = np.linalg.norm(photo.camera.project(points_cam[front]) - points2D[front], axis=1)
+    return errors
+
+
+def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
+               windows: tuple[float, ...] = (16.0, 8.0)) -> ImagePose:
+    """One image against the scan, from `start` (its cam_from_lidar through the similarity)."""
+    pose, fit_inliers, points2D, points3D = np.asarray(start, float)[:3], 0, np.zeros((0, 2)), np.zeros((0, 3))
+    for window in windows:
+        points2D, points3D = correspondences(photo, scan, pose, window)
+        fit = np.arange(len(points2D)) % HELD_OUT_EVERY != 0
+        fitted, inliers = its.pose_from_correspondences(points2D[fit], points3D[fit], photo.camera,
+                                                        options["pnp_max_error_px"], options["min_inliers"])
+        if fitted is None:
+            return _unconfirmed(photo.name, f"{fit.sum()} correspondences with the scan rendered at its pose "
+                                f"({window:g} px window), no pose with {options['min_inliers']} inliers",
+                                len(points2D), None, start, status="no evidence")
+        pose, fit_inliers = fitted, int(inliers.sum())
+    held = np.arange(len(points2D)) % HELD_OUT_EVERY == 0
+    if held.sum() < options["min_held_out"]:
+        return _unconfirmed(photo.name, f"{held.sum()} held-out correspondences (need {options['min_held_out']})",
+                            len(points2D), None, start, status="no evidence")
+    threshold = options["pnp_max_error_px"]
+    fitted_errors = _errors(photo, pose, points2D[held], points3D[held])
+    start_errors = _errors(photo, start, points2D[held], points3D[held])
+    fit_share = fit_inliers / max(int((~held).sum()), 1)
+    if not clearly_better(fitted_errors, start_errors, threshold):  # the similarity's pose explains them as well
+        pose, fitted_errors = np.asarray(start, float)[:3], start_errors
+    agree = fitted_errors <= threshold
+    moved_m = float(np.linalg.norm(camera_center(pose) - camera_center(start)))
+    moved_deg = rotation_angle_deg(pose[:, :3], np.asarray(start)[:3, :3])
+    reason = ""
+    if agree.sum() < options["min_held_out"]:
+        reason = f"{agree.sum()} of {held.sum()} held-out correspondences within {threshold:g} px of its pose"
+    elif agree.mean() < 0.5 * fit_share:
+        reason = (f"{agree.mean():.0%} of the held-out correspondences within {threshold:g} px of its pose, where "
+                  f"{fit_share:.0%} of those it was fitted on are (a pose fitted to chance matches)")
+    return ImagePose(photo.name, "unconfirmed" if reason else "confirmed", reason, pose.tolist(), len(points2D),
+                     fit_inliers, int(held.sum()), _median(fitted_errors[agree]), _median(start_errors[start_errors <= threshold]),
+                     moved_m, moved_deg, "scan" if moved_m > 0 or moved_deg > 0 else "similarity",
+                     float(agree.mean()), float((start_errors <= threshold).mean()))
+
+
+def _median(values: np.ndarray) -> float | None:
+    return float(np.median(values)) if len(values) else None
+
+
+def clearly_better(fitted_errors: np.ndarray, start_errors: np.ndarray, threshold_px: float) -> bool:
+    """Whether the pose fitted against the scan explains the held-out correspondences clearly better
+    than the similarity's (15 points more of them within the threshold): on a sparse scan's render
+    the correspondences are only good to about 2 px, and a pose fitted on ~100 of them is then
+    worse than the similarity fitted on the whole model (40 mm against 13 mm on the small scene),
+    though both explain the held-out correspondences equally well."""
+    return float((fitted_errors <= threshold_px).mean()) > float((start_errors <= threshold_px).mean()) + 0.15
+
+
+def _unconfirmed(name: str, reason: str, count: int, pose, start, status: str = "unconfirmed") -> ImagePose:
+    return ImagePose(name, status, reason, None if pose is None else np.asarray(pose).tolist(), count, 0, 0,
+                     None, None, None, None)
+
+
+def summary(poses: list[ImagePose]) -> dict:
+    """Counts and medians over the images, and the unconfirmed images by name."""
+    confirmed = [p for p in poses if p.status == "confirmed"]
+    median = lambda values: float(np.median(values)) if values else None  # noqa: E731
+    return {"images": len(poses), "confirmed": len(confirmed),
+            "no_evidence": sum(p.status == "no evidence" for p in poses),
+            "posed_from_the_scan": sum(p.pose_from == "scan" for p in confirmed),
+            "held_out_error_px_median": median([p.held_out_error_px for p in confirmed]),
+            "start_error_px_median": median([p.start_error_px for p in confirmed if p.start_error_px is not None]),
+            "moved_m_median": median([p.moved_m for p in confirmed]),
+            "moved_deg_median": median([p.moved_deg for p in confirmed]),
+            "unconfirmed": {p.name: p.reason for p in poses if p.status == "unconfirmed"},
+            "without_evidence": {p.name: p.reason for p in poses if p.status == "no evidence"}}
+
+
+def scan_state(xyz: np.ndarray, rgb: np.ndarray, spacing_m: float) -> tuple:
+    """An executor setup's state: the scan every image is posed against."""
+    return xyz, rgb, spacing_m
+
+
+def pose_image_unit(scan: tuple, unit: tuple) -> ImagePose:
+    """An executor unit: (image path, name, CameraModel, cam_from_model, start cam_from_lidar, options)."""
+    path, name, camera, cam_from_model, start, options = unit
+    try:
+        photo = its.load_photo(path, name, camera, cam_from_model)
+    except OSError as error:
+        return _unconfirmed(name, str(error), 0, None, start)
+    return pose_image(photo, scan, np.asarray(start, float)[:3], options)  # a pose holds at any image size

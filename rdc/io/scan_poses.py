@@ -1,0 +1,86 @@
+"""Every frame's pose in the scan's frame, as register_lidar left them (registration/): an image's
+own pose against the scan where register_lidar confirmed one (image_poses.json), nothing for an
+image it could not confirm (no ground truth), and a video frame moved like the confirmed images of
+its video on either side of it (the correction interpolated along the video); the similarity
+(lidar_from_model.txt) alone where no image was posed on its own (a workspace from before, or
+`register_lidar.image_poses: false`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from rdc.geometry.poses import cam_from_world_matrix, camera_center
+from rdc.geometry.sim3 import Sim3
+from rdc.io.colmap import model_poses
+
+IMAGE_POSES = "image_poses.json"
+
+
+class ScanPoses:
+    def __init__(self, registration_dir: Path):
+        registration_dir = Path(registration_dir)
+        self.lidar_from_model = Sim3.from_matrix(np.loadtxt(registration_dir / "lidar_from_model.txt"))
+        path = registration_dir / IMAGE_POSES
+        self.images = json.loads(path.read_text())["images"] if path.is_file() else {}
+
+    def similarity_pose(self, cam_from_model: np.ndarray) -> np.ndarray:
+        return self.lidar_from_model.transform_cam_from_world(cam_from_model)
+
+    def confirmed(self, name: str) -> np.ndarray | None:
+        entry = self.images.get(name)
+        return np.asarray(entry["cam_from_lidar"], float) if entry and entry["status"] == "confirmed" else None
+
+    def photo(self, name: str, cam_from_model: np.ndarray) -> np.ndarray | None:
+        """cam_from_lidar of a photo: its own where confirmed against the scan, None where it was
+        checked and not confirmed (no ground truth), the similarity's where it was never checked."""
+        if name in self.images:
+            return self.confirmed(name)
+        return self.similarity_pose(cam_from_model)
+
+    def video(self, names: list[str], cam_from_model: list[np.ndarray | None]) -> list[np.ndarray | None]:
+        """cam_from_lidar of a video's frames in order (None where the frame has no pose): each moved
+        like the confirmed frames before and after it (their centre's shift and their rotation's
+        change, both in the scan's frame, interpolated by frame index; held beyond the ends)."""
+        similarity = [None if pose is None else self.similarity_pose(pose) for pose in cam_from_model]
+        anchors = [(k, self.confirmed(name), similarity[k]) for k, name in enumerate(names)
+                   if similarity[k] is not None and self.confirmed(name) is not None]
+        if not anchors:
+            return similarity
+        order = np.array([_frame_order(n)[1] if _frame_order(n)[0] == 0 else k for k, n in enumerate(names)], float)
+        index = order[[k for k, _, _ in anchors]]
+        turns = Rotation.from_matrix([refined[:, :3].T @ start[:, :3] for _, refined, start in anchors])
+        shifts = np.array([camera_center(refined) - camera_center(start) for _, refined, start in anchors])
+        slerp = Slerp(index, turns) if len(anchors) > 1 else None
+        out = []
+        for k, pose in enumerate(similarity):
+            if pose is None:
+                out.append(None)
+                continue
+            at = float(np.clip(order[k], index[0], index[-1]))
+            turn = (slerp([at])[0] if slerp else turns[0]).as_matrix()
+            shift = np.array([np.interp(at, index, shifts[:, i]) for i in range(3)])
+            world_from_cam = turn @ pose[:, :3].T
+            out.append(cam_from_world_matrix(world_from_cam, camera_center(pose) + shift))
+        return out
+
+    def of_model(self, reconstruction, video: bool) -> dict[str, np.ndarray]:
+        """{image name: cam_from_lidar} of a model's registered images: a video's trajectory in frame
+        order, each frame moved like its video's confirmed frames; photos without the unconfirmed."""
+        poses = model_poses(reconstruction)
+        names = sorted(poses, key=_frame_order)
+        if video:
+            return {n: p for n, p in zip(names, self.video(names, [poses[n] for n in names])) if p is not None}
+        photos = {n: self.photo(n, poses[n]) for n in names}
+        return {n: p for n, p in photos.items() if p is not None}
+
+    def unconfirmed(self) -> list[str]:
+        return sorted(n for n, entry in self.images.items() if entry["status"] != "confirmed")
+
+
+def _frame_order(name: str):
+    stem = Path(name).stem
+    return (0, int(stem), name) if stem.isdigit() else (1, 0, name)

@@ -1,0 +1,101 @@
+"""Every image posed against the scan on its own (rdc.geometry.image_poses), and the poses the later
+steps take from it (rdc.io.scan_poses)."""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from rdc.geometry import image_poses
+from rdc.geometry.camera import CameraModel
+from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_angle_deg
+from rdc.io.pointcloud import read_point_cloud
+from rdc.io.poses import read_poses_txt
+from rdc.io.scan_poses import ScanPoses
+
+OPTIONS = {"pnp_max_error_px": 3.0, "min_inliers": 20, "max_error_px": 3.0, "min_photos": 3, "min_share": 0.5,
+           "min_held_out": 5}
+
+
+def _write_registration(folder: Path, images: dict) -> Path:
+    folder.mkdir(parents=True)
+    np.savetxt(folder / "lidar_from_model.txt", np.eye(4))
+    (folder / "image_poses.json").write_text(json.dumps({"images": images}))
+    return folder
+
+
+def _entry(status, pose):
+    return {"status": status, "cam_from_lidar": None if pose is None else np.asarray(pose).tolist()}
+
+
+def test_video_frames_follow_the_confirmed_frames_of_their_video(tmp_path):
+    """Frames 0 and 10 confirmed 1 cm and 3 cm east of where the similarity put them (the same
+    orientation): frame 5 moves 2 cm, frame 12 (after the last) 3 cm, the unconfirmed frame 4 like
+    its neighbours; a photo checked and not confirmed has no pose, one never checked the similarity's."""
+    level = np.diag([1.0, -1.0, -1.0])  # a camera looking down
+    start = {k: cam_from_world_matrix(level, [0.5 * k, 0.0, 10.0]) for k in range(13)}
+    moved = {k: cam_from_world_matrix(level, [0.5 * k + shift, 0.0, 10.0]) for k, shift in ((0, 0.01), (10, 0.03))}
+    names = [f"videos/v/frames/{k:06d}.jpg" for k in range(13)]
+    registration = _write_registration(tmp_path / "registration", {
+        names[0]: _entry("confirmed", moved[0]), names[10]: _entry("confirmed", moved[10]),
+        names[4]: _entry("unconfirmed", None), "pictures/p/a.jpg": _entry("unconfirmed", None)})
+    poses = ScanPoses(registration)
+    video = poses.video(names, [start[k] for k in range(13)])
+    shifts = [camera_center(video[k])[0] - 0.5 * k for k in range(13)]
+    assert shifts[5] == pytest.approx(0.02, abs=1e-9) and shifts[12] == pytest.approx(0.03, abs=1e-9)
+    assert shifts[4] == pytest.approx(0.018, abs=1e-9) and shifts[0] == pytest.approx(0.01, abs=1e-9)
+    assert all(rotation_angle_deg(video[k][:, :3], level.T) < 1e-6 for k in range(13))
+    assert poses.photo("pictures/p/a.jpg", start[0]) is None
+    np.testing.assert_allclose(poses.photo("pictures/p/b.jpg", start[3]), start[3])
+    assert poses.unconfirmed() == ["pictures/p/a.jpg", names[4]]
+
+
+def test_a_rotation_correction_is_interpolated_along_the_video(tmp_path):
+    """Frame 0 confirmed as the similarity put it, frame 8 turned 2 deg about the vertical: frame 4
+    turns 1 deg and keeps its centre."""
+    level = np.diag([1.0, -1.0, -1.0])
+    start = [cam_from_world_matrix(level, [k, 0.0, 10.0]) for k in range(9)]
+    turn = Rotation.from_euler("z", 2, degrees=True).as_matrix()
+    names = [f"videos/v/frames/{k:06d}.jpg" for k in range(9)]
+    registration = _write_registration(tmp_path / "registration", {
+        names[0]: _entry("confirmed", start[0]),
+        names[8]: _entry("confirmed", cam_from_world_matrix(turn @ level, [8, 0.0, 10.0]))})
+    video = ScanPoses(registration).video(names, start)
+    assert rotation_angle_deg(video[4][:, :3], start[4][:, :3]) == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(camera_center(video[4]), [4, 0, 10], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def small_scan_photo(synth_small, synth_small_registered):
+    """A photo of the small scene, its true cam_from_lidar and the scan (xyz, colour, spacing)."""
+    ws = Path(synth_small_registered["workspace"])
+    names = (synth_small / "truth" / "dslr" / "frames.txt").read_text().split()
+    truth = dict(zip(names, read_poses_txt(synth_small / "truth" / "dslr" / "cam_from_world.txt")))
+    geo = yaml.safe_load((synth_small / "truth" / "geo.yaml").read_text())
+    scene_from_local = np.loadtxt(ws / "centroid.txt") - np.array(geo["origin_m"])  # local + this = scene
+    model = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
+    image = next(model.image(i) for i in sorted(model.reg_image_ids()) if model.image(i).name.startswith("pictures/"))
+    name = Path(image.name).stem
+    true_pose = truth[name].copy()
+    true_pose[:, 3] += true_pose[:, :3] @ scene_from_local
+    cloud = read_point_cloud(ws / "lidar" / "cloud.ply")
+    spacing = json.loads((ws / "lidar" / "summary.json").read_text())["median_spacing_m"]
+    return ws / image.name, CameraModel.from_pycolmap(image.camera), true_pose, (cloud.xyz, cloud.rgb, spacing)
+
+
+def test_a_photo_of_another_place_is_not_confirmed(small_scan_photo, shared_data, tmp_path):
+    """A real photo of another building, where the small scene's photo was: no pose against the scan."""
+    path, camera, true_pose, scan = small_scan_photo
+    other = cv2.imread(str(shared_data / "entry-p10" / "images" / "0004.jpg"))
+    foreign = tmp_path / path.name
+    cv2.imwrite(str(foreign), cv2.resize(other, (camera.width, camera.height), interpolation=cv2.INTER_AREA))
+    posed = image_poses.pose_image_unit(scan, (foreign, "pictures/dslr/foreign.jpg", camera, true_pose, true_pose,
+                                               OPTIONS))
+    assert posed.status != "confirmed" and posed.reason
+    registration = _write_registration(tmp_path / "registration", {"pictures/dslr/foreign.jpg": posed.as_dict()})
+    assert ScanPoses(registration).photo("pictures/dslr/foreign.jpg", true_pose) is None  # no ground truth
