@@ -166,8 +166,16 @@ def summary(poses: list[ImagePose]) -> dict:
             "start_error_px_median": median([p.start_error_px for p in confirmed if p.start_error_px is not None]),
             "moved_m_median": median([p.moved_m for p in confirmed]),
             "moved_deg_median": median([p.moved_deg for p in confirmed]),
+            "sfm_contradicted": contradicted(confirmed),
             "unconfirmed": {p.name: p.reason for p in poses if p.status == "unconfirmed"},
             "without_evidence": {p.name: p.reason for p in poses if p.status == "no evidence"}}
+
+
+def contradicted(confirmed: list[ImagePose]) -> bool:
+    """Whether the scan contradicts the SfM model: at least three, and half, of the confirmed images
+    are posed clearly better by the scan than where the model (through the similarity) puts them."""
+    from_scan = sum(p.pose_from == "scan" for p in confirmed)
+    return from_scan >= max(3, len(confirmed) / 2)
 
 
 def scan_state(xyz: np.ndarray, rgb: np.ndarray, spacing_m: float) -> tuple:

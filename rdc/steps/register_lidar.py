@@ -208,6 +208,11 @@ def log_image_poses(summary: dict) -> None:
              + (f" (moved {summary['moved_m_median'] * 1000:.1f} mm, {summary['moved_deg_median']:.3f} deg median; "
                 f"held-out correspondences {summary['held_out_error_px_median']:.2f} px median)"
                 if summary["confirmed"] else ""))
+    if summary["sfm_contradicted"]:
+        log.warning(f"the scan contradicts the SfM model: {summary['posed_from_the_scan']} of {summary['confirmed']} "
+                    f"confirmed images are posed clearly better by it ({summary['moved_m_median'] * 1000:.0f} mm, "
+                    f"{summary['moved_deg_median']:.2f} deg median from where the model puts them); their poses "
+                    "against the scan replace the model's")
     unconfirmed = {**summary["unconfirmed"], **summary["without_evidence"]}
     photos = sorted(name for name in unconfirmed if not name.startswith("videos/"))
     if photos:
