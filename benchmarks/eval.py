@@ -2,6 +2,7 @@
 synthetic set of frames (default 1000 at 1242x375, 30 % of the pixels with GT), and peak memory.
 
     python benchmarks/eval.py [--frames 1000] [--distinct 50] [--workers 2] [--skip-baseline]
+    python benchmarks/eval.py --fixed-cost 20,200 [--repeat 2]
 
 "before" is the accumulator rdc eval had until issue 16 (copied below, `BaselineAccumulator`), fed
 frame by frame in one process as its evaluate() did, without writing its report; "after" is today's
@@ -14,6 +15,10 @@ per process). With --distinct below
 --frames, that many distinct frames are written and listed again and again (test_files.txt) up to
 --frames: the streaming evaluation does the same work and keeps the same state per frame, without
 10k frames on disk (10000 frames: the < 2 GB RSS check; --skip-baseline to spare the slow path).
+
+--fixed-cost SMALL,LARGE times the `rdc eval` command itself (a fresh process each time: imports,
+numba's cached kernels, workers, report and plots) at SMALL and LARGE frames, by default and with
+--workers 1, and extrapolates its cost at 0 frames and per frame (issue 27: under 1.5 CPU s fixed).
 """
 
 from __future__ import annotations
@@ -205,13 +210,85 @@ def report(label: str, result: dict, pixels: int, workers: int) -> str:
             f"peak RSS {rss:6.0f} MB ({processes} process{'es' if processes > 1 else ''})   MRE {result['mre']:.6f}")
 
 
+def run_cli(root: Path, frames: int, workers: int | None) -> tuple[float, float]:
+    """(wall s, CPU s) of `rdc eval` on the first `frames` listed frames, as a user runs it: a fresh
+    process, imports, numba's cache, workers and the report with its plots included (the CPU time of
+    the processes it started too: each is waited for, so their time adds up in ours)."""
+    import os
+    import subprocess
+    import sys
+
+    listed = root / f"test_files_{frames}.txt"
+    listed.write_text("".join((root / "test_files.txt").read_text().splitlines(keepends=True)[:frames]))
+    argv = [sys.executable, "-m", "rdc.cli", "eval", "--dataset", str(root / "gt"), "--pred", f"pred={root / 'pred'}",
+            "--list", str(listed), "--out", str(root / f"cli_report_{frames}_{workers}")]
+    if workers is not None:
+        argv += ["--workers", str(workers)]
+    _become_subreaper()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    result = subprocess.run(argv, capture_output=True, text=True, cwd=Path(__file__).parents[1],
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    wall = time.perf_counter() - start
+    _reap_orphans()
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if result.returncode:
+        raise SystemExit(f"rdc eval failed: {result.stderr[-800:]}")
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def _become_subreaper() -> None:
+    """The eval's fork server outlives it (its workers' parent): as the subreaper (Linux) this process
+    inherits it and, once it is reaped, its CPU time and its workers' count in RUSAGE_CHILDREN."""
+    import ctypes
+
+    ctypes.CDLL(None).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
+
+
+def _reap_orphans(timeout_s: float = 30.0) -> None:
+    import os
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            pid, _ = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            time.sleep(0.05)
+
+
+def fixed_cost(root: Path, small: int, large: int, repeat: int) -> None:
+    """`rdc eval` at `small` and `large` frames, by default and with --workers 1: the cost at 0 frames
+    (extrapolated from the two) and per frame, CPU and wall; the best of `repeat` runs after a first one
+    (which may compile numba's kernels into its cache)."""
+    run_cli(root, small, 1)  # numba's cache, the file cache
+    print(f"rdc eval, {small} and {large} frames, best of {repeat} (load {__import__('os').getloadavg()[0]:.1f}):")
+    for workers, label in ((None, "default workers"), (1, "--workers 1")):
+        best = {n: min((run_cli(root, n, workers) for _ in range(repeat)), key=lambda r: r[1]) for n in (small, large)}
+        for index, unit in ((1, "CPU"), (0, "wall")):
+            per_frame = (best[large][index] - best[small][index]) / (large - small)
+            fixed = best[small][index] - small * per_frame
+            print(f"  {label:<16} {unit:<4} {small} frames {best[small][index]:6.2f} s, {large} frames "
+                  f"{best[large][index]:6.2f} s -> fixed {fixed:5.2f} s + {1000 * per_frame:5.1f} ms/frame")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1000)
     parser.add_argument("--distinct", type=int, default=50, help="distinct frames on disk")
     parser.add_argument("--workers", type=int, default=2, help="processes of the parallel run")
     parser.add_argument("--skip-baseline", action="store_true", help="only today's evaluate()")
+    parser.add_argument("--fixed-cost", metavar="SMALL,LARGE", help="instead: the `rdc eval` command at SMALL and "
+                        "LARGE frames (20,200 say), by default and with --workers 1: its cost at 0 frames and per frame")
+    parser.add_argument("--repeat", type=int, default=2, help="--fixed-cost: runs of each, the best kept")
     args = parser.parse_args()
+    if args.fixed_cost:
+        small, large = (int(v) for v in args.fixed_cost.split(","))
+        with tempfile.TemporaryDirectory() as tmp:
+            write_frames(Path(tmp), large, min(args.distinct, large))
+            fixed_cost(Path(tmp), small, large, args.repeat)
+        return
     distinct = min(args.distinct, args.frames)
     pixels = args.frames * SHAPE[0] * SHAPE[1]
     with tempfile.TemporaryDirectory() as tmp:

@@ -470,7 +470,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="score predicted optical flow instead of depth: <sequence>/<frame>.png (KITTI flow), "
                          ".npy (H x W x 2) or .flo against the dataset's <sequence>/flow/ (STRIDE k > 1: "
                          "flow_<k>/); EPE and Fl-all (docs/metrics.md)")
-    ev.add_argument("--workers", type=int, default=0, help="processes (0: one per CPU, at most 8)")
+    ev.add_argument("--workers", type=int, default=0, help="processes (0: one per idle CPU, at most 8 and one "
+                    "per 1,000 frames; a small job or a busy machine is scored in this process)")
     ev.add_argument("--executor", metavar="WHERE", help="score on a Dask cluster: dask (a LocalCluster here) or a "
                     "scheduler's address tcp://host:8786; the dataset and predictions on a file system the workers see")
     ev.add_argument("--out", default="report", help="report folder")

@@ -32,7 +32,13 @@ from rdc.eval.inputs import Prediction, load_gt
 from rdc.eval.metrics import Accumulator, prepare_frame
 from rdc.eval.protocols import Settings
 
-FRAMES_PER_WORKER = 16  # fewer frames than this per worker: not worth a process
+FRAMES_PER_WORKER = 16  # --workers N: fewer frames than this per worker is not worth a process
+# The default's own threshold, measured (benchmarks/eval.py, 2 cores shared with other jobs, KITTI-size
+# frames): a worker costs 1.2 CPU s to start (its process, numba's cached kernels) against 10.8 ms a
+# frame, so that below ~1000 frames a worker the extra CPU is over a tenth of the job; and on that
+# loaded machine 2 workers were slower than one at every size tried (200: 10.9 vs 10.3 s wall, 1000:
+# 23.6 vs 16.3 s). The default starts workers only on CPUs the load average says are idle.
+DEFAULT_FRAMES_PER_WORKER = 1000
 MAX_CHUNK = 128  # frames per task: a task sends back its histograms and error map (~8 MB at 1242x375)
 
 
@@ -108,11 +114,14 @@ def chunks(frames: list[str], workers: int) -> list[list[tuple[int, str]]]:
 
 
 def auto_workers(frames: int, requested: int | None = None) -> int:
-    """requested (0 or None: the CPUs this process may use, at most 8), never more than one per
-    FRAMES_PER_WORKER frames."""
-    if not requested:
-        requested = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1, 8)
-    return max(1, min(requested, frames // FRAMES_PER_WORKER))
+    """requested, never more than one per FRAMES_PER_WORKER frames; by default (0 or None) the CPUs
+    this process may use that other jobs leave idle (the 1-minute load average), at most 8 and one
+    per DEFAULT_FRAMES_PER_WORKER frames: a small job or a busy machine scores in this process."""
+    if requested:
+        return max(1, min(requested, frames // FRAMES_PER_WORKER))
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    idle = int(cpus - os.getloadavg()[0] + 0.5) if hasattr(os, "getloadavg") else cpus
+    return max(1, min(cpus, idle, 8, frames // DEFAULT_FRAMES_PER_WORKER))
 
 
 def _timed(func, task):

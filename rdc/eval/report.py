@@ -21,7 +21,6 @@ from rdc.eval.engine import Job, Workers, auto_workers, chunks, fit_sequences, s
 from rdc.eval.inputs import (Prediction, check_ground_truth, check_predictions, dataset_frames, load_gt,
                              read_fpv)
 from rdc.eval.metrics import LOWER_IS_BETTER, METRICS
-from rdc.eval.poses import odometry_scales
 from rdc.eval.protocols import Settings, describe, resolve_settings
 from rdc.io.dataset_yaml import read_dataset_yaml
 from rdc.units import METRES
@@ -91,6 +90,8 @@ def dataset_units(dataset: Path, settings: Settings) -> str | None:
 
 def _odometry(dataset: Path, preds: dict, frames: list[str], prediction_poses) -> dict:
     """{name: {frame: factor}}: true over predicted displacement to the next frame."""
+    from rdc.eval.poses import odometry_scales  # pandas and scipy: for --scale odometry only
+
     factors = {}
     for name, pred in preds.items():
         poses_root = (prediction_poses or {}).get(name, pred.path)

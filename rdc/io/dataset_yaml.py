@@ -15,7 +15,6 @@ import numpy as np
 import yaml
 
 from rdc.errors import UserError
-from rdc.geometry.scale_reference import frame_key
 
 FILE = "dataset.yaml"
 FORMAT = "rdc-dataset 1"
@@ -60,6 +59,8 @@ def registration_block(report: dict) -> dict:
 
 
 def sequence_of(photo: str) -> str | None:
+    from rdc.geometry.scale_reference import frame_key  # pycolmap: not for `rdc eval`, which reads units only
+
     key = frame_key(str(photo))
     return key.split("/")[0] if key else None
 
