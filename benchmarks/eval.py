@@ -210,7 +210,7 @@ def report(label: str, result: dict, pixels: int, workers: int) -> str:
             f"peak RSS {rss:6.0f} MB ({processes} process{'es' if processes > 1 else ''})   MRE {result['mre']:.6f}")
 
 
-def run_cli(root: Path, frames: int, workers: int | None) -> tuple[float, float]:
+def run_cli(root: Path, frames: int, workers: int | None, *extra: str) -> tuple[float, float]:
     """(wall s, CPU s) of `rdc eval` on the first `frames` listed frames, as a user runs it: a fresh
     process, imports, numba's cache, workers and the report with its plots included (the CPU time of
     the processes it started too: each is waited for, so their time adds up in ours)."""
@@ -224,6 +224,7 @@ def run_cli(root: Path, frames: int, workers: int | None) -> tuple[float, float]
             "--list", str(listed), "--out", str(root / f"cli_report_{frames}_{workers}")]
     if workers is not None:
         argv += ["--workers", str(workers)]
+    argv += list(extra)
     _become_subreaper()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
@@ -264,8 +265,9 @@ def fixed_cost(root: Path, small: int, large: int, repeat: int) -> None:
     (which may compile numba's kernels into its cache)."""
     run_cli(root, small, 1)  # numba's cache, the file cache
     print(f"rdc eval, {small} and {large} frames, best of {repeat} (load {__import__('os').getloadavg()[0]:.1f}):")
-    for workers, label in ((None, "default workers"), (1, "--workers 1")):
-        best = {n: min((run_cli(root, n, workers) for _ in range(repeat)), key=lambda r: r[1]) for n in (small, large)}
+    for workers, extra, label in ((None, (), "default"), (1, (), "--workers 1"), (None, ("--no-plots",), "--no-plots")):
+        best = {n: min((run_cli(root, n, workers, *extra) for _ in range(repeat)), key=lambda r: r[1])
+                for n in (small, large)}
         for index, unit in ((1, "CPU"), (0, "wall")):
             per_frame = (best[large][index] - best[small][index]) / (large - small)
             fixed = best[small][index] - small * per_frame

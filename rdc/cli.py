@@ -302,7 +302,8 @@ def _cmd_eval(args) -> int:
                            args.fpv and Path(args.fpv), args.min_depth, args.max_depth, args.scale,
                            args.interpolation, bar, poses, protocol=args.protocol, align=args.align,
                            align_per=args.align_per, crop=args.crop, invalid=args.invalid, ranges=_ranges(args.ranges),
-                           references=references, workers=args.workers, gt_pixels=args.gt_pixels, executor=executor)
+                           references=references, workers=args.workers, gt_pixels=args.gt_pixels, executor=executor,
+                           draw_plots=not args.no_plots)
     finally:
         if executor is not None:
             executor.close()
@@ -474,6 +475,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "per 1,000 frames; a small job or a busy machine is scored in this process)")
     ev.add_argument("--executor", metavar="WHERE", help="score on a Dask cluster: dask (a LocalCluster here) or a "
                     "scheduler's address tcp://host:8786; the dataset and predictions on a file system the workers see")
+    ev.add_argument("--no-plots", action="store_true", help="summary.json and summary.md only, no PNG plots nor "
+                    "their CSVs (matplotlib not imported: about 2 CPU s less, for scripts that read the figures)")
     ev.add_argument("--out", default="report", help="report folder")
     ev.set_defaults(func=_cmd_eval)
 

@@ -36,10 +36,11 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
              prediction_poses: dict[str, Path] | None = None, *, protocol: str = "rdc", align: str | None = None,
              align_per: str = "image", crop: str | None = None, invalid: str | None = None, ranges=None,
              references: dict[str, Path] | None = None, workers: int | None = None,
-             gt_pixels: str = "all", executor=None) -> dict:
+             gt_pixels: str = "all", executor=None, draw_plots: bool = True) -> dict:
     """Score every predictor (and reference predictor) and write the report into `out`; returns
     {name: overall metrics and counts}. None options take the protocol's default; `executor` (from
-    rdc.executor) a Dask one to score the frames' chunks on its workers."""
+    rdc.executor) a Dask one to score the frames' chunks on its workers; without `draw_plots`, summary.json
+    and summary.md only (no PNG nor CSV of the plots, matplotlib not imported)."""
     settings = resolve_settings(protocol, min_depth, max_depth, crop, align, align_per, invalid, scale, ranges,
                                 gt_pixels)
     dataset, out = Path(dataset), Path(out)
@@ -73,7 +74,7 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
     _warn_missing(summary, settings)
     out.mkdir(parents=True, exist_ok=True)
     write_report(out, accumulators, settings, dataset, frames, preds, set(references), bool(job.fpv), fitted, run,
-                 units=units)
+                 units=units, draw_plots=draw_plots)
     return summary
 
 
@@ -140,9 +141,15 @@ def report_data(accumulators: dict, settings: Settings, dataset: Path, frames: l
 
 def write_report(out: Path, accumulators: dict, settings: Settings, dataset: Path, frames: list[str], preds: dict,
                  references: set, with_fpv: bool, fitted: dict | None = None, run: dict | None = None,
-                 units: str | None = None) -> None:
+                 units: str | None = None, draw_plots: bool = True) -> None:
     data = report_data(accumulators, settings, dataset, frames, references, run, units)
     (out / "summary.json").write_text(json.dumps(_clean(data), indent=2))
+    paths = _plots(out, accumulators, settings, dataset, frames, preds, with_fpv, fitted) if draw_plots else None
+    (out / "summary.md").write_text("\n".join(summary_markdown(data, settings, paths)) + "\n")
+
+
+def _plots(out: Path, accumulators: dict, settings: Settings, dataset: Path, frames: list[str], preds: dict,
+           with_fpv: bool, fitted: dict | None) -> list[Path]:
     paths = [plots.plot_error_vs_depth(out, accumulators, "gt", "ground-truth depth (m)"),
              plots.plot_error_vs_depth(out, accumulators, "est", "predicted depth (m), as scored"),
              plots.plot_log_ratio(out, accumulators)]
@@ -150,7 +157,7 @@ def write_report(out: Path, accumulators: dict, settings: Settings, dataset: Pat
         paths.append(plots.plot_error_vs_fpv(out, accumulators))
     paths.append(plots.plot_error_map(out, accumulators))
     paths.append(plots.plot_samples(out, dataset, frames, preds, settings, fitted))
-    (out / "summary.md").write_text("\n".join(summary_markdown(data, settings, paths)) + "\n")
+    return paths
 
 
 def header(key: str) -> str:
@@ -178,7 +185,7 @@ def metric_table(rows: list[tuple[str, dict]], columns: list[str], lead: list[st
     return lines
 
 
-def summary_markdown(data: dict, settings: Settings, plot_paths: list[Path]) -> list[str]:
+def summary_markdown(data: dict, settings: Settings, plot_paths: list[Path] | None) -> list[str]:
     s, predictors = data["settings"], data["predictors"]
     columns = s["columns"]
     methods = [(n, p) for n, p in predictors.items() if not p["reference"]]
@@ -211,6 +218,8 @@ def summary_markdown(data: dict, settings: Settings, plot_paths: list[Path]) -> 
         lines += metric_table([(f"{n} | {r} | {v['gt_pixels']:,}", v) for n, p in predictors.items()
                                for r, v in p["ranges"].items()], columns, ["algorithm", "GT depth (m)", "GT pixels"],
                               bold=False)
+    if plot_paths is None:
+        return lines + ["", "## Plots", "", "Not drawn (`rdc eval --no-plots`)."]
     lines += ["", "## Plots", "", "Data of every plot in the CSV file of the same name (error maps: "
               "`error_map_<algorithm>.csv`).", ""] + [f"![{p.stem}]({p.name})" for p in plot_paths]
     return lines
