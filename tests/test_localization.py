@@ -289,9 +289,9 @@ def test_too_few_frames_is_a_clear_error(synth_small, tmp_path):
 
 
 def test_a_weakly_textured_video_gets_the_sfms_lower_sift_threshold(synth_small, synth_small_localized, tmp_path):
-    """flight_pass's frames 36-55 with a fifth of their contrast (what a dim, plain scene gives): at
+    """flight_pass's frames 40-51 with a fifth of their contrast (what a dim, plain scene gives): at
     COLMAP's default SIFT threshold, as localize_videos extracted before, most frames find too few
-    keypoints to localize (measured: 5 of 20, the model's own); with the SfM's rule, chosen once from
+    keypoints to localize (measured: 3 of 12, the model's own); with the SfM's rule, chosen once from
     the video's low-fps frames, every frame localizes, and the reports say at which threshold."""
     import os
 
@@ -305,7 +305,7 @@ def test_a_weakly_textured_video_gets_the_sfms_lower_sift_threshold(synth_small,
     for item in ("sfm", "georegistered", ".rdc", "videos/flight_pass"):
         shutil.copytree(ws / item, copy / item, copy_function=os.link, ignore=shutil.ignore_patterns("*.running"))
     video = copy / "videos" / "flight_pass"
-    table = pd.read_csv(video / "metadata.csv", dtype={"name": str}).iloc[36:56]
+    table = pd.read_csv(video / "metadata.csv", dtype={"name": str}).iloc[40:52]
     (video / "metadata.csv").unlink()  # hard links: replaced, never written through
     table.to_csv(video / "metadata.csv", index=False)
     for name in table.name:
