@@ -71,7 +71,7 @@ def test_a_recleaned_scan_leaves_the_steps_before_the_registration_done(synth_sm
 
 @pytest.mark.slow
 def test_after_a_new_scan_only_the_registration_and_after_rerun_with_the_ground_truth_of_a_new_run(
-        synth_small, synth_small_rendered, tmp_path, caplog):
+        synth_small, synth_small_rendered, tmp_path, caplog, capsys):
     rerun = _scene(synth_small, synth_small_rendered, tmp_path / "rerun", Path(synth_small_rendered["workspace"]))
     with caplog.at_level(logging.INFO, logger="rdc.pipeline"):
         ran = Pipeline(rerun).run(until="render_depth")
@@ -91,5 +91,8 @@ def test_after_a_new_scan_only_the_registration_and_after_rerun_with_the_ground_
         finite = np.isfinite(a) & (b > 0)
         pixels += int(finite.sum())
         worst = max(worst, float(np.max(np.abs(a[finite] - b[finite]) / b[finite], initial=0.0)))
+    with capsys.disabled():
+        print(f"\nnew scan: {len(maps)} depth maps, {pixels} ground-truth pixels, largest relative difference "
+              f"to a run from scratch {worst:.2g}")
     assert pixels > 100_000
     assert worst <= 1e-6
