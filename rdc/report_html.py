@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import re
 import time
 from pathlib import Path
 
@@ -24,22 +25,73 @@ COVERAGE_FRAMES = 12  # frames sampled per sequence for the coverage figure
 STYLE = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0 auto;max-width:1180px;padding:0 24px 48px;color:#1d2430}
 h1{font-size:26px;margin:24px 0 4px} h2{font-size:20px;margin:32px 0 8px;border-bottom:1px solid #dde2ea;padding-bottom:4px}
-.meta{color:#5a6576;font-size:13px} table{border-collapse:collapse;font-size:14px;margin:8px 0}
+h3{font-size:16px;margin:4px 0 6px}
+.meta{color:#5a6576;font-size:13px} table{border-collapse:collapse;font-size:14px;margin:0}
+.scroll{overflow-x:auto;max-width:100%;margin:8px 0}
 td,th{padding:4px 10px;border-bottom:1px solid #e6e9ef;text-align:left;vertical-align:top} th{background:#f4f6f9}
 td.num{text-align:right;font-variant-numeric:tabular-nums} .bar{background:#4c78a8;height:10px;border-radius:2px}
 img{max-width:min(100%,760px);border:1px solid #dde2ea;border-radius:4px} figure{margin:8px 0 16px} figcaption{font-size:13px;color:#5a6576}
+img.zoom{cursor:zoom-in}
 .grid{display:grid;grid-template-columns:repeat(auto-fill,minmax(360px,1fr));gap:12px} .grid img{max-width:100%}
 td.barcell{width:180px} .wide img{max-width:100%}
-.verdict{display:inline-block;padding:2px 10px;border-radius:12px;font-weight:600;color:#fff}
+.verdict{display:inline-block;padding:2px 10px;border-radius:12px;font-weight:600;color:#fff;font-size:13px}
 .strong{background:#2e8b57} .weak{background:#d2691e} .unverified,.missing{background:#8a8f98}
-.note{color:#5a6576;font-style:italic} .scroll{overflow-x:auto} .half{display:inline-block;width:49%;vertical-align:top} .half img{max-width:100%} code{font-size:13px;background:#f4f6f9;padding:0 3px} nav a{margin-right:12px;font-size:14px}
+.note{color:#5a6576;font-style:italic} .half{display:inline-block;width:49%;vertical-align:top} .half img{max-width:100%}
+code{font-size:13px;background:#f4f6f9;padding:0 3px} nav a{margin-right:12px;font-size:14px}
+.headlines{display:grid;grid-template-columns:repeat(auto-fill,minmax(360px,1fr));gap:12px}
+.headline,.truth{border:1px solid #dde2ea;border-radius:6px;padding:10px 14px;background:#fafbfc}
+.headline ul{margin:0;padding-left:18px;font-size:14px} .headline li{margin:3px 0}
+.truth{border-color:#2e8b57}
+table.sortable th{cursor:pointer;vertical-align:bottom} table.sortable th::after{content:" \\2195";color:#9aa3b0}
+#lightbox{max-width:96vw;max-height:96vh;padding:8px;border:0;border-radius:6px;overflow:auto}
+#lightbox img{max-width:none;max-height:none;border:0;cursor:zoom-out;display:block} #lightbox::backdrop{background:rgba(0,0,0,.7)}
+#lightbox p{margin:4px 0 0;font-size:13px;color:#5a6576}
+.picker{display:flex;gap:8px;align-items:center;margin:8px 0} .picker select{font-size:14px;padding:2px 4px}
+.panels{display:grid;grid-template-columns:repeat(auto-fill,minmax(260px,1fr));gap:8px} .panels figure{margin:0}
+.panels img{max-width:100%}
+.tall{max-height:560px;overflow-y:auto} .tall thead th{position:sticky;top:0;z-index:1}
+#evidence-table td.reason{min-width:240px;font-size:13px}
 """
 
-# Marks every image that decoded on the body, for a headless browser to check (tests/test_report_html.py).
-CHECK_SCRIPT = """
-window.addEventListener('load',function(){var i=[].slice.call(document.images);
-document.body.dataset.images=i.length;document.body.dataset.broken=i.filter(function(x){return !x.naturalWidth}).length;});
+# The page's own script (no other): a click on a figure opens it at full size in a <dialog>, a click on
+# a sortable table's header sorts its rows, the frame browser shows the frame picked (also from the URL
+# hash #frame=N). It marks on the body how many images decoded, for a headless browser to check
+# (tests/test_report_html.py).
+SCRIPT = """
+function rdcOpen(img){var box=document.getElementById('lightbox'),big=document.getElementById('lightbox-img');
+big.src=img.src;document.getElementById('lightbox-caption').textContent=img.alt;if(!box.open)box.showModal();}
+function rdcSortBy(th){var table=th.closest('table'),body=table.tBodies[0],col=th.cellIndex;
+var up=th.dataset.dir!=='up';[].forEach.call(th.parentNode.cells,function(c){delete c.dataset.dir;});th.dataset.dir=up?'up':'down';
+var rows=[].slice.call(body.rows),key=function(r){var c=r.cells[col],v=c.dataset.v!==undefined?c.dataset.v:c.textContent;
+var n=parseFloat(v);return isNaN(n)||!/^\\s*[-+]?[0-9.]/.test(v)?v.toLowerCase():n;};
+rows.sort(function(a,b){var x=key(a),y=key(b);if(typeof x!==typeof y){x=String(x);y=String(y);}return (x<y?-1:x>y?1:0)*(up?1:-1);});
+rows.forEach(function(r){body.appendChild(r);});}
+function rdcBrowser(){var data=document.getElementById('fb-data');if(!data)return;var frames=JSON.parse(data.textContent);
+var select=document.getElementById('fb-select'),panels=document.getElementById('fb-panels'),browser=document.getElementById('browser');
+frames.forEach(function(f,i){var o=document.createElement('option');o.value=i;o.textContent=f.sequence+' / '+f.frame;select.appendChild(o);});
+function show(i){i=Math.max(0,Math.min(frames.length-1,i));var f=frames[i];select.value=i;panels.textContent='';
+f.panels.forEach(function(p){var fig=document.createElement('figure'),img=document.createElement('img'),cap=document.createElement('figcaption');
+img.src=p.src;img.alt=f.sequence+'/'+f.frame+': '+p.label;img.className='zoom';cap.textContent=p.label;fig.appendChild(img);fig.appendChild(cap);panels.appendChild(fig);});
+var g=f.figures,t=(100*g.gt_share).toFixed(1)+' % GT pixels';if(g.measured_share!==undefined)t+=', '+(100*g.measured_share).toFixed(1)+' % measured';
+if(g.compared)t+=', '+(100*g.within_1pct/g.compared).toFixed(2)+' % within 1 % of the truth, '+g.ghost+' ghost pixels';
+document.getElementById('fb-figures').textContent=t+'; depth colours '+f.near_m.toFixed(1)+' to '+f.far_m.toFixed(1)+' m';
+browser.dataset.shown=f.sequence+'/'+f.frame;browser.dataset.index=i;browser.dataset.panels=f.panels.length;}
+rdcShowFrame=show;select.addEventListener('change',function(){show(+select.value);});
+document.getElementById('fb-prev').addEventListener('click',function(){show(+select.value-1);});
+document.getElementById('fb-next').addEventListener('click',function(){show(+select.value+1);});
+document.addEventListener('keydown',function(e){if(document.getElementById('lightbox').open||e.target.tagName==='SELECT')return;
+if(e.key==='ArrowRight')show(+select.value+1);if(e.key==='ArrowLeft')show(+select.value-1);});
+var m=/frame=(\\d+)/.exec(location.hash);show(m?+m[1]:0);}
+var rdcShowFrame=null;
+document.addEventListener('click',function(e){var t=e.target;
+if(t.id==='lightbox-img'||t.id==='lightbox'){document.getElementById('lightbox').close();return;}
+if(t.tagName==='IMG'&&t.classList.contains('zoom'))rdcOpen(t);
+if(t.tagName==='TH'&&t.closest('table.sortable'))rdcSortBy(t);});
+window.addEventListener('load',function(){var i=[].slice.call(document.images).filter(function(x){return x.id!=='lightbox-img';});
+document.body.dataset.images=i.length;document.body.dataset.broken=i.filter(function(x){return !x.naturalWidth}).length;rdcBrowser();});
 """
+
+LIGHTBOX = ('<dialog id="lightbox"><img id="lightbox-img" alt=""><p id="lightbox-caption"></p></dialog>')
 
 
 def _read_json(path: Path) -> dict | None:
@@ -63,15 +115,24 @@ def data_uri(path: Path) -> str | None:
 def _figure(uri: str | None, caption: str) -> str:
     if uri is None:
         return f'<p class="note">{_esc(caption)}: not written yet</p>'
-    return f'<figure><img src="{uri}" alt="{_esc(caption)}"><figcaption>{_esc(caption)}</figcaption></figure>'
+    return (f'<figure><img class="zoom" src="{uri}" alt="{_esc(caption)}" title="click: full size">'
+            f"<figcaption>{_esc(caption)}</figcaption></figure>")
 
 
-def _table(header: list[str], rows: list[list], numeric: set[int] = frozenset()) -> str:
+def _cell(index: int, value, numeric: set[int]) -> str:
+    if index in numeric:
+        return f'<td class="num">{value}</td>'
+    if str(value).startswith('<div class="bar"'):
+        return f'<td class="barcell">{value}</td>'
+    return f"<td>{value}</td>"
+
+
+def _table(header: list[str], rows: list[list], numeric: set[int] = frozenset(), sortable: bool = False) -> str:
+    """A table in a box that scrolls sideways when the table is wider than the page."""
     head = "".join(f"<th>{_esc(h)}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f'<td class="num">{c}</td>' if i in numeric else
-                                   f'<td class="barcell">{c}</td>' if str(c).startswith('<div class="bar"') else f"<td>{c}</td>"
-                                   for i, c in enumerate(row)) + "</tr>" for row in rows)
-    return f"<table><tr>{head}</tr>{body}</table>"
+    body = "".join("<tr>" + "".join(_cell(i, c, numeric) for i, c in enumerate(row)) + "</tr>" for row in rows)
+    kind = ' class="sortable"' if sortable else ""
+    return f'<div class="scroll"><table{kind}><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>'
 
 
 # --- sections ------------------------------------------------------------------------------------
@@ -146,6 +207,56 @@ def registration_section(workspace: Path) -> str:
                                              for p in overlays) + "</div>")
 
 
+EVIDENCE_SKIPPED = ("name", "photo", "cam_from_lidar")  # the row's label, and a matrix
+
+
+def _evidence_value(value) -> tuple[str, str]:
+    """(shown text, sort key) of one image's figure."""
+    if isinstance(value, bool):
+        return ("yes" if value else "no"), str(int(value))
+    if isinstance(value, float):
+        return f"{value:.3g}" if abs(value) < 1000 else f"{value:.0f}", repr(value)
+    if value is None:
+        return "", ""
+    return _esc(value), _esc(value)
+
+
+def _evidence_cell(column: str, value) -> str:
+    text, key = _evidence_value(value)
+    if key and key[0] in "-0123456789":
+        return f'<td class="num" data-v="{key}">{text}</td>'
+    return f'<td class="{_esc(column)}">{text}</td>'
+
+
+def evidence_section(workspace: Path) -> str:
+    """register_lidar's evidence per image (image_poses.json, else report.json's photo rows): a table
+    sorted by a click on a header."""
+    from rdc.report_summary import image_statuses
+
+    images = image_statuses(workspace)
+    if not images:
+        return ""
+    columns = [k for k in dict.fromkeys(k for entry in images.values() for k in entry) if k not in EVIDENCE_SKIPPED]
+    source = "image_poses.json" if (workspace / "registration" / "image_poses.json").is_file() else "report.json (photos)"
+    rows = []
+    for name, entry in images.items():
+        rows.append(f'<tr><td title="{_esc(name)}">{_esc(_short_image_name(name))}</td>'
+                    + "".join(_evidence_cell(c, entry.get(c)) for c in columns) + "</tr>")
+    confirmed = sum(1 for e in images.values() if e.get("status") == "confirmed")
+    head = "".join(f'<th title="{_esc(h)}">{_esc(h.replace("_", " "))}</th>' for h in ["image", *columns])
+    return (f'<h2 id="evidence">Registration evidence per image</h2><p>registration/{source}: {confirmed} of '
+            f"{len(images)} images confirmed against the scan; click a header to sort.</p>"
+            f'<div class="scroll tall"><table class="sortable" id="evidence-table"><thead><tr>{head}</tr></thead>'
+            f"<tbody>{''.join(rows)}</tbody></table></div>")
+
+
+def _short_image_name(name: str) -> str:
+    """`videos/<video>/frames/000012.jpg` and `pictures/<group>/IMG_1.jpg` as `<video>/000012`, `<group>/IMG_1`."""
+    parts = Path(name).with_suffix("").parts
+    kept = [p for p in parts[1:] if p != "frames"] if parts and parts[0] in ("videos", "pictures") else parts
+    return "/".join(kept) or name
+
+
 def trajectories_section(workspace: Path) -> str:
     plots = sorted((workspace / "trajectories").glob("*/trajectory.png"))
     if not plots:
@@ -164,7 +275,7 @@ def coverage(depth_dir: Path, frames: int = COVERAGE_FRAMES) -> dict:
 
 
 def overlay_png(image_path: Path, depth: np.ndarray) -> str | None:
-    """The image with its ground truth (inverse depth, rainbow) blended on it, as a PNG data URI."""
+    """The image with its ground truth (inverse depth, rainbow) blended on it, as a JPEG data URI."""
     import cv2
 
     from rdc.io.visualize import colorize, read_rgb
@@ -180,8 +291,9 @@ def overlay_png(image_path: Path, depth: np.ndarray) -> str | None:
     near, far = np.quantile(valid, [0.02, 0.98])
     gt = colorize(depth, float(near), float(max(far, near * 1.5)), cv2.COLORMAP_RAINBOW, dilate_px=1)
     blend = np.where(gt.any(axis=2, keepdims=True), (0.35 * rgb + 0.65 * gt).astype(np.uint8), rgb)
-    ok, png = cv2.imencode(".png", cv2.cvtColor(np.hstack([rgb, blend]), cv2.COLOR_RGB2BGR))
-    return f"data:image/png;base64,{base64.b64encode(png.tobytes()).decode()}" if ok else None
+    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(np.hstack([rgb, blend]), cv2.COLOR_RGB2BGR),
+                            [cv2.IMWRITE_JPEG_QUALITY, 88])
+    return f"data:image/jpeg;base64,{base64.b64encode(jpeg.tobytes()).decode()}" if ok else None
 
 
 def _frame_images(workspace: Path, sequence: str) -> dict[str, Path]:
@@ -215,8 +327,6 @@ def ground_truth_section(workspace: Path) -> str:
 
 def _inline(text: str) -> str:
     """**bold** and `code` of a markdown line, escaped."""
-    import re
-
     text = _esc(text)
     text = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
     return re.sub(r"`(.+?)`", r"<code>\1</code>", text)
@@ -225,8 +335,6 @@ def _inline(text: str) -> str:
 def markdown_table(text: str, folder: Path | None = None) -> str:
     """The headings, pipe tables, paragraphs and images of an rdc eval summary.md as HTML (what it
     uses, nothing more); images are inlined from `folder`."""
-    import re
-
     out, table = [], []
     for line in text.splitlines() + [""]:
         if line.startswith("|"):
@@ -235,8 +343,7 @@ def markdown_table(text: str, folder: Path | None = None) -> str:
                 table.append(cells)
             continue
         if table:
-            out.append('<div class="scroll">' + _table(table[0], [[_inline(c) for c in row] for row in table[1:]],
-                                                       set(range(1, len(table[0])))) + "</div>")
+            out.append(_table(table[0], [[_inline(c) for c in row] for row in table[1:]], set(range(1, len(table[0])))))
             table = []
         image = re.match(r"!\[(.*?)\]\((.+?)\)", line.strip())
         if image and folder is not None:
@@ -264,18 +371,25 @@ def eval_section(workspace: Path, eval_dirs: list[Path]) -> str:
 
 def render(workspace: Path, eval_dirs: list[Path] = (), title: str | None = None) -> str:
     workspace = Path(workspace)
+    from rdc.report_frames import browser_section
+    from rdc.report_summary import headline_section, truth_root, truth_section
+
     steps = manifests(workspace)
-    sections = [timings_section(steps), sampling_section(workspace), registration_section(workspace),
+    sections = [headline_section(workspace), truth_section(workspace), timings_section(steps),
+                sampling_section(workspace), registration_section(workspace), evidence_section(workspace),
                 trajectories_section(workspace), ground_truth_section(workspace),
-                eval_section(workspace, list(eval_dirs))]
-    nav = "".join(f'<a href="#{i}">{n}</a>' for i, n in (("timings", "steps"), ("sampling", "sampling"),
-                                                         ("registration", "registration"), ("trajectories", "trajectories"),
-                                                         ("groundtruth", "ground truth"), ("eval", "evaluation")))
+                browser_section(workspace, truth_root(workspace)), eval_section(workspace, list(eval_dirs))]
+    anchors = re.findall(r'<h2 id="(\w+)">([^<]*)', "".join(sections))
+    nav = "".join(f'<a href="#{anchor}">{_esc(_nav_label(label))}</a>' for anchor, label in anchors)
     heading = _esc(title or f"rdc report: {workspace}")
     return (f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{heading}</title>"
-            f"<style>{STYLE}</style><script>{CHECK_SCRIPT}</script></head><body><h1>{heading}</h1>"
+            f"<style>{STYLE}</style><script>{SCRIPT}</script></head><body><h1>{heading}</h1>"
             f'<p class="meta">written {time.strftime("%Y-%m-%d %H:%M:%S")} by rdc {_esc(_version())}</p>'
-            f"<nav>{nav}</nav>{''.join(sections)}</body></html>")
+            f"<nav>{nav}</nav>{''.join(sections)}{LIGHTBOX}</body></html>")
+
+
+def _nav_label(heading: str) -> str:
+    return heading.strip().split(" per ")[0].lower()
 
 
 def _version() -> str:
