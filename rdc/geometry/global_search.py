@@ -6,6 +6,8 @@ puts them. (FPFH + RANSAC, tried first, failed on sparse SfM points against a de
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import open3d as o3d
 import pycolmap
@@ -16,6 +18,8 @@ from rdc.geometry import image_to_scan as its
 from rdc.geometry.poses import rigid_matrix, rotation_angle_deg
 from rdc.geometry.scan_registration import fine_registration, robust_radius
 from rdc.geometry.sim3 import Sim3
+
+log = logging.getLogger("rdc.register_lidar")
 
 
 HEIGHT_BANDS = 6
@@ -202,6 +206,9 @@ def global_registration(source_xyz, source_ups, target, section, spacing, photos
                 hypothesis.update(matrix=refined, icp_fitness=fitness, **score)
     judged.sort(key=key, reverse=True)
     best = judged[0]
+    log.info(f"global search: {len(judged)} hypotheses judged by {len(scouts)} photos; the best posed "
+             f"{best['photos_posed']} photos with {best['correspondences']} correspondences"
+             + (f", the next {judged[1]['photos_posed']} with {judged[1]['correspondences']}" if len(judged) > 1 else ""))
     if best["photos_posed"] == 0:
         raise SearchFailed("the global registration failed: no photo matches the scan rendered at any of the "
                            f"{len(judged)} hypotheses", {"photos": list(scouts), "hypotheses": judged})
