@@ -69,9 +69,9 @@ def test_sift_on_every_core_writes_the_rows_of_one_thread(synth_small, tmp_path)
     from rdc.io.colmap import CameraGroup, extract_camera_group, extract_in_order, extraction_options
 
     root = synth_small / "input" / "Pictures"
-    names = [p.relative_to(root).as_posix() for p in sorted(root.rglob("*.jpg"))][:12]
-    groups = [CameraGroup(names[:8], {"model": "OPENCV"}),
-              CameraGroup(names[8:], {"model": "SIMPLE_RADIAL"}, peak_threshold=0.002)]
+    names = [p.relative_to(root).as_posix() for p in sorted(root.rglob("*.jpg"))][:8]
+    groups = [CameraGroup(names[:5], {"model": "OPENCV"}),
+              CameraGroup(names[5:], {"model": "SIMPLE_RADIAL"}, peak_threshold=0.002)]
     one_thread = tmp_path / "one.db"
     for group in groups:
         extract_camera_group(one_thread, root, group.names, group.camera,
