@@ -99,3 +99,26 @@ def test_a_photo_of_another_place_is_not_confirmed(small_scan_photo, shared_data
     assert posed.status != "confirmed" and posed.reason
     registration = _write_registration(tmp_path / "registration", {"pictures/dslr/foreign.jpg": posed.as_dict()})
     assert ScanPoses(registration).photo("pictures/dslr/foreign.jpg", true_pose) is None  # no ground truth
+
+
+def test_a_failed_global_search_says_what_it_tried(tmp_path):
+    """No photo matches the scan at any hypothesis (here: no photo at all): the search raises with
+    every hypothesis it judged, which register_lidar writes to registration.rejected/search.json."""
+    from rdc.config import SCHEMA
+    from rdc.geometry.cloud_ops import to_open3d
+    from rdc.geometry.global_search import SearchFailed, global_registration
+    from rdc.io.registration_files import json_default
+
+    rng = np.random.default_rng(0)
+    xyz = np.concatenate([rng.uniform([-10, -10, 0], [10, 10, 0.1], (3000, 3)),
+                          rng.uniform([-3, -3, 0], [3, 3, 4], (1000, 3))])
+    target = to_open3d(xyz)
+    target.estimate_normals()
+    section = {key: option.default for key, option in SCHEMA["register_lidar"].items()}
+    with pytest.raises(SearchFailed) as failure:
+        global_registration(xyz[::7] * 0.5, [np.array([0, 0, 1.0])], target, section, 0.3, {},
+                            (xyz, np.full_like(xyz, 0.5), 0.3), OPTIONS)
+    tried = json.loads(json.dumps(failure.value.tried, default=json_default))
+    assert tried["photos"] == [] and len(tried["hypotheses"]) == section["global_hypotheses"]
+    assert all(len(h["matrix"]) == 4 and h["photos_posed"] == 0 for h in tried["hypotheses"])
+    assert "no photo matches the scan" in str(failure.value)
