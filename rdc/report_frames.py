@@ -140,9 +140,11 @@ def browser_section(workspace: Path, truth_root: Path | None = None, budget: int
     if not frames:
         return '<h2 id="frames">Frame browser</h2><p class="note">render_depth has not run.</p>'
     payload = json.dumps(frames, separators=(",", ":")).replace("</", "<\\/")
+    rendered = sum(1 for _ in (Path(workspace) / "depth").glob("*/*.npy"))
     return ('<h2 id="frames">Frame browser</h2>'
-            f"<p>{len(frames)} frames spread over the sequences (of the rendered ones), at {PANEL_WIDTH} px: "
-            "click a panel for it at that size; the arrow keys step through the frames.</p>"
+            f"<p>{len(frames)} of the {rendered} frames with ground truth, spread over the sequences, at "
+            f"{PANEL_WIDTH} px: click a panel for it at that size; the arrows, the list or the arrow keys step "
+            "through the frames.</p>"
             '<div id="browser"><div class="picker"><button type="button" id="fb-prev">&larr;</button>'
             '<select id="fb-select"></select><button type="button" id="fb-next">&rarr;</button>'
             '<span id="fb-figures" class="meta"></span></div><div id="fb-panels" class="panels"></div></div>'

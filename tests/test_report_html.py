@@ -197,6 +197,69 @@ def test_frames_are_spread_over_every_sequence_within_the_budget(report_page):
         assert len(names) == min(16, len(rendered)) and names[0] == rendered[0] and names[-1] == rendered[-1]
 
 
+def dense_workspace(root: Path) -> Path:
+    """A one-frame workspace with what render_depth writes for dense ground truth with confidence
+    (20 x 16 px, measured on the left half), a synthetic truth beside it: GT within 1 % of the truth
+    on 150 pixels, 10 % behind it (ghosts) on 10, none on the 160 of the top rows."""
+    import cv2
+    import numpy as np
+
+    workspace, folder = root / "workspace", root / "workspace" / "depth" / "pass"
+    for sub in ("occlusion", "measured", "confidence"):
+        (folder / sub).mkdir(parents=True)
+    truth = np.full((16, 20), 10.0, np.float32)
+    depth = truth * np.float32(1.005)
+    depth[:8] = np.inf
+    depth[15, :10] = 11.0  # 10 % behind the true surface
+    np.save(folder / "000000.npy", depth)
+    np.save(folder / "occlusion" / "000000.npy", truth)
+    measured = np.where(np.isfinite(depth) & (np.arange(20) < 10), 255, 0).astype(np.uint8)
+    cv2.imwrite(str(folder / "measured" / "000000.png"), measured)
+    np.savez(folder / "confidence" / "000000.npz", points=np.where(np.isfinite(depth), 2, 0).astype(np.uint16),
+             boundary_distance_px=np.zeros((16, 20), np.float16))
+    (workspace / "depth" / "report.json").write_text(json.dumps({"pass": {
+        "frames": 1, "density": "dense", "mean_gt_pixel_share": 0.5, "mean_measured_pixel_share": 0.25}}))
+    (workspace / "videos" / "pass" / "frames").mkdir(parents=True)
+    cv2.imwrite(str(workspace / "videos" / "pass" / "frames" / "000000.jpg"), np.full((32, 40, 3), 128, np.uint8))
+    (root / "truth" / "pass").mkdir(parents=True)
+    np.save(root / "truth" / "pass" / "000000.npy", truth)
+    return workspace
+
+
+def test_frame_of_dense_ground_truth_shows_every_panel_and_its_errors(tmp_path):
+    from rdc.report_frames import frame_panels
+    from rdc.report_summary import truth_root
+
+    workspace = dense_workspace(tmp_path)
+    frame = frame_panels(workspace, "pass", "000000", truth_root(workspace))
+    labels = [p["label"].split(" ")[0] for p in frame["panels"]]
+    assert labels == ["photo", "ground", "confidence:", "measured", "occlusion", "error"]
+    assert all(p["src"].startswith("data:image/jpeg;base64,") for p in frame["panels"])
+    assert frame["figures"] == {"gt_share": 0.5, "measured_share": 0.25, "compared": 160, "within_1pct": 150,
+                                "ghost": 10}
+
+
+def test_headline_of_dense_ground_truth_splits_measured_and_interpolated(tmp_path):
+    workspace = dense_workspace(tmp_path)
+    page = write_report(workspace).read_text()
+    box = page[page.index('<div class="headline" data-sequence="pass">'):].split("</div>")[0]
+    assert "<b>50.0 %</b> of the pixels have ground truth (dense); typical: 72-78 %" in box
+    assert "<b>50 %</b> of the ground-truth pixels measured" in box and "<b>50 %</b> interpolated" in box
+    assert "1 of 1 images have ground truth; 1 localized, 0 interpolated, 0 not registered" in box
+    truth = page[page.index('id="truth-box"'):]
+    assert "computed from" in truth and "<b>93.75%</b>" in truth  # 150 of the 160 GT pixels within 1 %
+
+
+def test_truth_box_reads_the_demo_report_when_there_is_one(tmp_path):
+    workspace = dense_workspace(tmp_path)
+    figures = {"frames": 1, "gt_share": 0.5, "within_1pct_share": 0.9986, "ghost_share": 0.0001,
+               "over_empty_share": 0.0002}
+    poses = {"frames": 1, "localized": 1, "median_center_error_mm": 4.2, "median_rotation_error_deg": 0.031}
+    (tmp_path / "demo_report.json").write_text(json.dumps({"ground_truth": {"pass": figures}, "poses": {"pass": poses}}))
+    truth = write_report(workspace).read_text().split('id="truth-box"')[1]
+    assert "(rdc demo)" in truth and "<b>99.86%</b>" in truth and "4.2 mm" in truth and "0.031 deg" in truth
+
+
 @needs_chromium
 def test_page_loads_with_every_image_and_no_console_error(browser, report_page, shots):
     body = browser.js("({images: +document.body.dataset.images, broken: +document.body.dataset.broken})")
