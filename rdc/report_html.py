@@ -19,6 +19,7 @@ import numpy as np
 from rdc.log import human
 
 FILE = "report.html"
+WIDE_TABLE = 8  # columns from which a table is set smaller
 OVERLAYS_PER_SEQUENCE = 2
 COVERAGE_FRAMES = 12  # frames sampled per sequence for the coverage figure
 
@@ -49,6 +50,7 @@ table.sortable th{cursor:pointer;vertical-align:bottom} table.sortable th::after
 .picker{display:flex;gap:8px;align-items:center;margin:8px 0} .picker select{font-size:14px;padding:2px 4px}
 .panels{display:grid;grid-template-columns:repeat(auto-fill,minmax(260px,1fr));gap:8px} .panels figure{margin:0}
 .panels img{max-width:100%}
+table.compact{font-size:13px} table.compact td,table.compact th{padding:3px 6px}
 .tall{max-height:560px;overflow-y:auto} .tall thead th{position:sticky;top:0;z-index:1}
 #evidence-table td.reason{min-width:240px;font-size:13px}
 """
@@ -131,7 +133,8 @@ def _table(header: list[str], rows: list[list], numeric: set[int] = frozenset(),
     """A table in a box that scrolls sideways when the table is wider than the page."""
     head = "".join(f"<th>{_esc(h)}</th>" for h in header)
     body = "".join("<tr>" + "".join(_cell(i, c, numeric) for i, c in enumerate(row)) + "</tr>" for row in rows)
-    kind = ' class="sortable"' if sortable else ""
+    classes = " ".join(c for c, wanted in (("sortable", sortable), ("compact", len(header) > WIDE_TABLE)) if wanted)
+    kind = f' class="{classes}"' if classes else ""
     return f'<div class="scroll"><table{kind}><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>'
 
 
