@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import html
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger("rdc.report")
 
 # Measured coverage (share of the pixels with ground truth), docs/guide.md "Choosing the mesh: measured"
 TYPICAL_COVERAGE = {
@@ -190,8 +193,10 @@ def truth_comparison(workspace: Path) -> tuple[dict, str] | None:
     from rdc.eval.truth import compare_folders
 
     result = {"ground_truth": compare_folders(workspace / "depth", truth), "poses": {}}
-    if (workspace / "registration" / "lidar_from_model.txt").is_file():
+    try:
         result["poses"] = pose_rows(workspace, truth)
+    except (OSError, ValueError, RuntimeError) as exc:  # a model or the registration missing: no pose errors
+        log.info(f"report.html: no pose errors against the truth ({type(exc).__name__}: {exc})")
     return result, f"computed from {truth} at the poses render_depth used"
 
 
