@@ -170,6 +170,30 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
         assert center_mm < 10 and angle < 0.3  # measured 5.2-7.0 mm, 0.16-0.21 deg (the similarity: 6.9-7.4)
 
 
+def test_a_weak_similarity_is_refitted_to_the_images_confirmed_alone(icl_run):
+    """What register_lidar does when the similarity is weak but enough images are confirmed against
+    the scan on their own: the similarity that takes their SfM poses onto their scan poses (here the
+    registration turned 5 deg and moved 20 cm: recovered to 1e-6)."""
+    from scipy.spatial.transform import Rotation
+
+    from rdc.geometry.image_poses import ImagePose
+    from rdc.steps.register_lidar import images_carry, refit_to_images
+
+    root, _, _ = icl_run
+    ws = root / "workspace"
+    good = Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
+    turn = Rotation.from_rotvec(np.radians(5) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    other = Sim3(good.scale * 1.02, turn @ good.rotation, good.translation + [0.2, 0.0, 0.0])
+    model = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
+    images = [ImagePose(model.image(i).name, "confirmed", "", other.transform_cam_from_world(
+        np.asarray(model.image(i).cam_from_world().matrix())).tolist(), 100, 80, 20, 1.0, 1.0, 0.0, 0.0, "scan")
+        for i in model.reg_image_ids()]
+    refitted = Sim3.from_matrix(refit_to_images(model, images, good.matrix()))
+    np.testing.assert_allclose(refitted.matrix(), other.matrix(), atol=1e-6)
+    options = {"min_photos": 3, "min_share": 0.5}
+    assert images_carry({"confirmed": 4, "images": 5}, options) and not images_carry({"confirmed": 2, "images": 5}, options)
+
+
 def test_a_wrong_manual_registration_stops_the_run(icl_run, tmp_path):
     """The right registration moved by 30 cm (then turned by 5 deg), given with refine: false: the
     photos reject it; exit code 2, one line, nothing replaced."""
