@@ -16,9 +16,10 @@ from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from rdc.geometry import image_to_scan as its
-from rdc.geometry.poses import camera_center, rotation_angle_deg
+from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_angle_deg
 from rdc.geometry.scan_view import ScanView, render_scan
 
 HELD_OUT_EVERY = 5  # one correspondence in five is never fitted
@@ -40,6 +41,7 @@ class ImagePose:
     pose_from: str | None = None  # "scan": fitted against it; "similarity": the similarity's, as good
     held_out_agree: float | None = None  # share of the held-out correspondences within pnp_max_error_px
     start_agree: float | None = None  # the same under the similarity's pose
+    move_sigma: float | None = None  # the fitted pose's distance from the similarity's, in its own standard deviations
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -112,6 +114,7 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
                                 f"({window:g} px window), no pose with {options['min_inliers']} inliers",
                                 len(points2D), None, start, status="no evidence")
         pose, fit_inliers = fitted, int(inliers.sum())
+        inlier2D, inlier3D = points2D[fit][inliers], points3D[fit][inliers]
     held = np.arange(len(points2D)) % HELD_OUT_EVERY == 0
     if held.sum() < options["min_held_out"]:
         return _unconfirmed(photo.name, f"{held.sum()} held-out correspondences (need {options['min_held_out']})",
@@ -120,8 +123,10 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
     fitted_errors = _errors(photo, pose, points2D[held], points3D[held])
     start_errors = _errors(photo, start, points2D[held], points3D[held])
     fit_share = fit_inliers / max(int((~held).sum()), 1)
-    if not clearly_better(fitted_errors, start_errors, threshold):  # the similarity's pose explains them as well
-        pose, fitted_errors = np.asarray(start, float)[:3], start_errors
+    significance = move_significance(photo.camera, pose, np.asarray(start, float)[:3], inlier2D, inlier3D)
+    from_scan = clearly_better(fitted_errors, start_errors, threshold) and significance > SIGNIFICANT_MOVE
+    if not from_scan:
+        pose, fitted_errors = np.asarray(start, float)[:3], start_errors  # the similarity's pose is as good
     agree = fitted_errors <= threshold
     moved_m = float(np.linalg.norm(camera_center(pose) - camera_center(start)))
     moved_deg = rotation_angle_deg(pose[:, :3], np.asarray(start)[:3, :3])
@@ -133,8 +138,39 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
                   f"{fit_share:.0%} of those it was fitted on are (a pose fitted to chance matches)")
     return ImagePose(photo.name, "unconfirmed" if reason else "confirmed", reason, pose.tolist(), len(points2D),
                      fit_inliers, int(held.sum()), _median(fitted_errors[agree]), _median(start_errors[start_errors <= threshold]),
-                     moved_m, moved_deg, "scan" if moved_m > 0 or moved_deg > 0 else "similarity",
-                     float(agree.mean()), float((start_errors <= threshold).mean()))
+                     moved_m, moved_deg, "scan" if from_scan else "similarity",
+                     float(agree.mean()), float((start_errors <= threshold).mean()), significance)
+
+
+# A pose fitted alone is taken over the similarity's only where the move between them is far beyond
+# its own uncertainty, in sigmas. The reprojection covariance is optimistic (the correspondences'
+# errors are not independent: they come from one render): on the small scene the fitted poses that
+# are 4-5 cm worse than the similarity's lie 2-16 sigmas from it; a photo moved 5 cm / 1 deg, 120.
+SIGNIFICANT_MOVE = 20.0
+
+
+def move_significance(camera, fitted: np.ndarray, start: np.ndarray, points2D: np.ndarray,
+                      points3D: np.ndarray) -> float:
+    """The distance from the fitted pose to `start` in the fitted pose's own standard deviations
+    (Mahalanobis, from the reprojection Jacobian of its inliers). Far, narrow views of a flat scene
+    leave a rotation traded for a translation almost free (a drone photo 18 m above a sparse scan:
+    1-2 deg and decimetres at under a pixel): such a move is not significant however well it fits."""
+    def residuals(params):
+        turn = Rotation.from_rotvec(params[:3]).as_matrix()
+        world_from_cam = turn @ fitted[:, :3].T
+        pose = cam_from_world_matrix(world_from_cam, camera_center(fitted) + params[3:])
+        points_cam = points3D @ pose[:, :3].T + pose[:, 3]
+        return (camera.project(points_cam) - points2D).ravel()
+
+    base = residuals(np.zeros(6))
+    dof = max(len(base) - 6, 1)
+    variance = max(float(base @ base) / dof, 1e-6)
+    depth = float(np.median((points3D @ fitted[:, :3].T + fitted[:, 3])[:, 2]))
+    steps = np.r_[np.full(3, 1e-5), np.full(3, 1e-5 * max(depth, 1e-3))]
+    jacobian = np.stack([(residuals(np.eye(6)[k] * steps[k]) - base) / steps[k] for k in range(6)], axis=1)
+    turn_back = Rotation.from_matrix(start[:, :3].T @ fitted[:, :3]).as_rotvec()  # start_wc = exp(w) fitted_wc
+    move = np.r_[turn_back, camera_center(start) - camera_center(fitted)]
+    return float(np.sqrt(max(move @ (jacobian.T @ jacobian) @ move / variance, 0.0)))
 
 
 def _median(values: np.ndarray) -> float | None:
