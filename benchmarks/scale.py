@@ -3,8 +3,8 @@
 --part memory: peak memory (and time) of each scan-heavy step at 2M and 20M points, each step in its
 own process so that its peak is its own, on the `large` synthetic preset's scan (the 2M cloud: a
 random 10 % of it). prepare_lidar runs as the pipeline's step on a Lidar/ folder; register_lidar's
-scan-sized part (the cloud's normals and the fine ICP of 100k reconstruction-like points from a
-perturbed start); occlusion_mesh as the step builds it (footprint subsample, visibility from the
+scan-sized part (its ICP target: the voxel subsample and its normals, register_lidar.icp_voxel_factor;
+and the fine ICP of 100k reconstruction-like points from a perturbed start); occlusion_mesh as the step builds it (footprint subsample, visibility from the
 cameras, oriented normals, the tiled Delaunay graph cut, splats) with the preset's true cameras in
 place of an SfM; render_depth's FrameRenderer on the cloud and that mesh over true video poses,
 with the ground truth's quality against the true depth.
@@ -103,19 +103,18 @@ def _local_offset(scene: Path, folder: Path) -> np.ndarray:
 
 
 def _run_register_lidar(scene: Path, folder: Path) -> dict:
-    import open3d as o3d
     from scipy.spatial.transform import Rotation
 
     from rdc.config import SCHEMA
-    from rdc.geometry.cloud_ops import to_open3d
+    from rdc.geometry.cloud_ops import registration_target
     from rdc.geometry.sim3 import Sim3
     from rdc.geometry.scan_registration import fine_registration
 
     section = {key: option.default for key, option in SCHEMA["register_lidar"].items()}
     cloud = _cloud(folder)
     spacing = json.loads((folder / "workspace" / "lidar" / "summary.json").read_text())["median_spacing_m"]
-    target = to_open3d(cloud.xyz)  # as register_lidar.run: the whole cloud and its normals
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(10 * spacing, 0.05), max_nn=30))
+    voxel = section["icp_voxel_factor"] * section["final_distance_m"]  # as register_lidar.run
+    target = registration_target(cloud.xyz, spacing, voxel)
     rng = np.random.default_rng(1)
     count = min(100_000, len(cloud.xyz))
     source = cloud.xyz[rng.choice(len(cloud.xyz), count, replace=False)] + rng.normal(0, 0.02, (count, 3))
@@ -123,7 +122,8 @@ def _run_register_lidar(scene: Path, folder: Path) -> dict:
     transform, details = fine_registration(truth.inverse().apply(source), target, np.eye(4), section, spacing)
     probe = cloud.xyz.mean(axis=0, keepdims=True)
     error = float(np.linalg.norm(Sim3.from_matrix(transform).apply(probe) - truth.apply(probe)))
-    return {"points": len(cloud.xyz), "icp_stages": len(details["icp"]), "error_m": error}
+    return {"points": len(cloud.xyz), "target_points": len(target.points), "voxel_m": voxel,
+            "icp_stages": len(details["icp"]), "error_m": error}
 
 
 def _views(scene: Path, offset: np.ndarray, count: int, depth_only: bool = False) -> list:

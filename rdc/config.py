@@ -172,6 +172,11 @@ SCHEMA: dict[str, Any] = {
         "final_distance_m": _opt(0.02, float, "last point-to-plane ICP distance (2-3x the cloud noise)",
                                  min=1e-4),
         "max_iterations": _opt(50, int, "ICP iterations per scale", min=1),
+        "icp_voxel_factor": _opt(2.0, float, "the ICP's target and its normals: the scan voxel-subsampled at "
+                                 "this many final_distance_m (the coarse stages, whose distances are at least "
+                                 "twice that, do not need more), its last point-to-plane stages (within 2 x "
+                                 "final_distance_m) on the full-resolution points they can reach; 0: the whole "
+                                 "scan throughout", min=0.0),
         "max_scale_change": _opt(0.2, float, "ICP diverged if the scale moves more than this from a "
                                  "georegistered start", min=0.0),
         "coverage_distance_m": _opt(0.1, float, "a reconstruction point farther from the cloud is unscanned",

@@ -1,4 +1,6 @@
-"""Point cloud operations shared by steps: outlier removal, subsampling, spacing, ICP."""
+"""Point cloud operations shared by steps: outlier removal, subsampling, spacing, ICP, the ICP's
+target (a voxel subsample of the scan standing in for it, the full resolution where the last
+stages reach)."""
 
 from __future__ import annotations
 
@@ -43,6 +45,69 @@ def voxel_subsample_index(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
     keys = np.floor((xyz - xyz.min(axis=0)) / voxel_m).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     return np.sort(first)
+
+
+def normal_radius(spacing: float) -> float:
+    """The search radius of a scan's normals (up to 30 neighbours within it)."""
+    return max(10 * spacing, 0.05)
+
+
+class ScanTarget:
+    """The ICP's target: the scan voxel-subsampled (`cloud`, an open3d cloud with its normals, whose
+    attributes this stands in for: what only needs the scan's shape reads the subsample) and the
+    full-resolution points (`full_xyz`), which the last point-to-plane stages read near the
+    reconstruction only (`near`), their normals estimated there from their full-resolution
+    neighbourhoods: what the whole cloud's normals would give them."""
+
+    def __init__(self, cloud: o3d.geometry.PointCloud, full_xyz: np.ndarray, radius: float, voxel_m: float,
+                 max_nn: int = 30):
+        self.cloud, self.full_xyz, self.radius, self.voxel_m, self.max_nn = cloud, full_xyz, radius, voxel_m, max_nn
+        self._tree = None
+
+    def __getattr__(self, name):
+        return getattr(self.cloud, name)
+
+    def near(self, xyz: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+        """(points, normals) of the full-resolution points within `reach` of any of `xyz`."""
+        if self._tree is None:
+            self._tree = cKDTree(self.full_xyz)
+        balls = self._tree.query_ball_point(xyz, reach, workers=-1, return_sorted=False)
+        index = np.unique(np.concatenate([np.asarray(b, np.int64) for b in balls] or [np.zeros(0, np.int64)]))
+        return self.full_xyz[index], self.normals_at(index)
+
+    def normals_at(self, index: np.ndarray) -> np.ndarray:
+        """As open3d's estimate_normals with a hybrid search (the max_nn nearest within the radius):
+        the covariance's least eigenvector (unoriented: the point-to-plane ICP ignores the sign)."""
+        normals = np.zeros((len(index), 3))
+        normals[:, 2] = 1.0  # fewer than 3 neighbours, as open3d
+        for chunk in _chunks(len(index), 100_000):
+            distance, neighbour = self._tree.query(self.full_xyz[index[chunk]], k=self.max_nn,
+                                                   distance_upper_bound=self.radius, workers=-1)
+            valid = np.isfinite(distance)
+            points = self.full_xyz[np.where(valid, neighbour, 0)]
+            count = valid.sum(axis=1)
+            mean = (points * valid[..., None]).sum(axis=1) / count[:, None]
+            centered = (points - mean[:, None]) * valid[..., None]
+            covariance = np.einsum("nki,nkj->nij", centered, centered)
+            _, vectors = np.linalg.eigh(covariance)
+            block = normals[chunk]  # a view
+            block[count >= 3] = vectors[count >= 3, :, 0]
+        return normals
+
+
+def registration_target(xyz: np.ndarray, spacing: float, voxel_m: float):
+    """The ICP's target: with voxel_m > 0 a ScanTarget (one point per voxel of that size, the
+    centroid of the voxel's points, normals on the subsample), else the whole cloud with its
+    normals (an open3d cloud)."""
+    cloud = to_open3d(xyz)
+    if voxel_m <= 0:
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius(spacing), max_nn=30))
+        return cloud
+    sample = cloud.voxel_down_sample(voxel_m)
+    del cloud
+    sample.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius(max(spacing, voxel_m)),
+                                                                  max_nn=30))
+    return ScanTarget(sample, np.asarray(xyz, np.float64), normal_radius(spacing), voxel_m)
 
 
 def median_spacing(xyz: np.ndarray, sample: int = 100_000, seed: int = 0) -> float:

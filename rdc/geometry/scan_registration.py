@@ -37,16 +37,25 @@ def _icp(source, target, distance, init, with_scaling, iterations):
     return reg.registration_icp(source, target, distance, init, estimation, criteria)
 
 
-def fine_registration(source_xyz: np.ndarray, target: o3d.geometry.PointCloud, init: np.ndarray,
-                      section: dict, spacing: float) -> tuple[np.ndarray, dict]:
-    """Multi-scale ICP with scale, then point-to-plane with a robust kernel at the finest scale."""
+def fine_registration(source_xyz: np.ndarray, target, init: np.ndarray, section: dict,
+                      spacing: float) -> tuple[np.ndarray, dict]:
+    """Multi-scale ICP with scale, then point-to-plane with a robust kernel at the finest scale.
+
+    `target`: the scan with its normals (an open3d cloud), or a cloud_ops.ScanTarget (its voxel
+    subsample, see registration_target): then every stage runs on the subsample (the point-to-point
+    ones down to twice its voxel) but the point-to-plane ones within twice final_distance_m, which
+    run on the full-resolution points within their reach of the reconstruction: the last stages
+    converge where the whole cloud's do."""
+    cloud = getattr(target, "cloud", target)
     source = to_open3d(source_xyz)
     transform = np.asarray(init, float)
     distance = section["initial_distance_m"]
     finest = max(section["final_distance_m"], 3 * spacing)
+    # on a subsample the point-to-point stages stop at twice its voxel (a closer one finds too few)
+    stop = max(finest, 2 * getattr(target, "voxel_m", 0.0))
     history = []
     while True:
-        result = _icp(source, target, distance, transform, True, section["max_iterations"])
+        result = _icp(source, cloud, distance, transform, True, section["max_iterations"])
         scale = Sim3.from_matrix(result.transformation).scale
         history.append({"distance_m": distance, "fitness": result.fitness, "rmse_m": result.inlier_rmse,
                         "scale": scale})
@@ -55,22 +64,44 @@ def fine_registration(source_xyz: np.ndarray, target: o3d.geometry.PointCloud, i
                             f"{result.fitness:.3f}): no overlap between the cloud and the reconstruction? "
                             "Check registration/report.png, or give register_lidar.manual_matrix")
         transform = np.asarray(result.transformation)
-        if distance <= finest:
+        if distance <= stop:
             break
-        distance = max(distance / 2, finest)
+        distance = max(distance / 2, stop)
     # Point-to-plane with scale at the finer scales: the cloud's normals, not its sampling, decide.
-    target_xyz, normals = np.asarray(target.points), np.asarray(target.normals)
+    target_xyz, normals = np.asarray(cloud.points), np.asarray(cloud.normals)
     tree = cKDTree(target_xyz)
     distance, finest = min(section["initial_distance_m"], 8 * finest), section["final_distance_m"]
+    full_within = 2 * finest if cloud is not target else -np.inf
     while True:
-        transform, fitness, rmse = point_to_plane_icp_with_scale(source_xyz, target_xyz, normals, transform,
-                                                                 distance, section["max_iterations"], tree)
+        if distance <= full_within:
+            transform, fitness, rmse = _point_to_plane_full(source_xyz, target, transform, distance,
+                                                            section["max_iterations"])
+        else:
+            transform, fitness, rmse = point_to_plane_icp_with_scale(source_xyz, target_xyz, normals, transform,
+                                                                     distance, section["max_iterations"], tree)
         history.append({"distance_m": distance, "fitness": fitness, "rmse_m": rmse,
-                        "scale": Sim3.from_matrix(transform).scale, "point_to_plane": True})
+                        "scale": Sim3.from_matrix(transform).scale, "point_to_plane": True}
+                       | ({"full_resolution": True} if distance <= full_within else {}))
         if distance <= finest:
             break
         distance = max(distance / 2, finest)
     return transform, {"icp": history}
+
+
+def _point_to_plane_full(source_xyz, target, transform, distance, iterations):
+    """One point-to-plane stage on the full-resolution points within 2 x `distance` of where the
+    reconstruction starts it: every point its correspondences can reach while no point moves more
+    than `distance` (else the stage runs again from where it got, a few times at most)."""
+    for _ in range(5):
+        start = Sim3.from_matrix(transform).apply(source_xyz)
+        xyz, normals = target.near(start, 2 * distance)
+        moved, fitness, rmse = point_to_plane_icp_with_scale(source_xyz, xyz, normals, transform, distance,
+                                                             iterations, cKDTree(xyz))
+        shift = np.linalg.norm(Sim3.from_matrix(moved).apply(source_xyz) - start, axis=1).max()
+        transform = moved
+        if shift <= distance:
+            break
+    return transform, fitness, rmse
 
 
 def robust_radius(xyz: np.ndarray) -> float:

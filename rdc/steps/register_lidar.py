@@ -25,7 +25,6 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import pycolmap
 
 from rdc.errors import UserError
@@ -33,7 +32,7 @@ from rdc.executor import Setup
 from rdc.geometry import image_poses
 from rdc.geometry import image_to_scan as its
 from rdc.geometry.camera import CameraModel
-from rdc.geometry.cloud_ops import median_spacing, to_open3d
+from rdc.geometry.cloud_ops import median_spacing, registration_target
 from rdc.geometry.global_search import SearchFailed, camera_ups, global_registration
 from rdc.geometry.scan_registration import choose, quality_report, refine, uncovered_areas
 from rdc.geometry.sim3 import Sim3
@@ -66,8 +65,8 @@ def run(ctx: Context) -> None:
     manual = read_manual_matrix(Path(section["manual_matrix"])) if section["manual_matrix"] else None
     cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
     spacing = json.loads((ctx.read("lidar") / "summary.json").read_text())["median_spacing_m"]
-    target = to_open3d(cloud.xyz)
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(10 * spacing, 0.05), max_nn=30))
+    # the ICP: a voxel subsample, full resolution near the reconstruction at the end; the photos: cloud.xyz
+    target = registration_target(cloud.xyz, spacing, section["icp_voxel_factor"] * section["final_distance_m"])
     appearance = scan_appearance(cloud)
     scan = (cloud.xyz, appearance, spacing) if appearance is not None else None
     photos = load_photos(ctx.workspace.root, reconstruction, section["verify_photos"], ctx.progress) \
