@@ -166,14 +166,13 @@ def test_flow_matches_the_true_depth_and_poses(synth_small, synth_small_rendered
 def test_forward_and_backward_flow_agree(synth_small_rendered, flowed):
     """The flow from t to t+1 and, computed the same way, from t+1 back to t: a pixel's forward flow
     and the backward flow where it lands sum to zero within the landing's rounding to a pixel."""
-    from rdc.geometry.sim3 import Sim3
+    from rdc.io.scan_poses import ScanPoses
     from rdc.step import Context
     from rdc.steps.render_flow import STEP, flow_of_pair, video_frames
     from rdc.workspace import Workspace
 
     ctx = Context(synth_small_rendered, Workspace(synth_small_rendered["workspace"]), STEP)
-    lidar_from_model = Sim3.from_matrix(np.loadtxt(flowed / "registration" / "lidar_from_model.txt"))
-    frames = dict(video_frames(ctx, lidar_from_model))["flight_pass"]
+    frames = dict(video_frames(ctx, ScanPoses(flowed / "registration")))["flight_pass"]
     depth_dir = flowed / "depth" / "flight_pass"
     sums, mutual, forward_count = [], 0, 0
     for index in sorted(frames)[::6]:
