@@ -69,7 +69,8 @@ def _workspace_copy(config: dict, tmp_path: Path) -> dict:
 
 
 def _with_manual(config, matrix_path, refine=False):
-    section = dict(config["register_lidar"], manual_matrix=str(matrix_path), refine=refine)
+    # these tests are about the similarity from a manual matrix: no per-image poses (tested elsewhere)
+    section = dict(config["register_lidar"], manual_matrix=str(matrix_path), refine=refine, image_poses=False)
     return dict(config, register_lidar=section)
 
 
