@@ -235,3 +235,12 @@ def write_crash_log(exc: BaseException) -> Path | None:
         except OSError:
             continue
     return None
+
+
+def duration(seconds: float) -> str:
+    """`40 s`, `7 min`, `1.5 h`: an estimate, rounded as one."""
+    if seconds < 90:
+        return f"{max(seconds, 1):.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"

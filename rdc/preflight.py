@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from rdc.errors import UserError
-from rdc.log import human
+from rdc.log import duration, human
 
 log = logging.getLogger("rdc.check")
 
@@ -77,15 +77,7 @@ class Report:
         e = self.estimate
         return (f"check: {e.get('inputs', 'inputs')}; a full run needs about {e['disk_gb']:.1f} GB of disk "
                 f"({e['free_gb']:.0f} GB free), {e['memory_gb']:.1f} GB of memory ({e['memory_total_gb']:.0f} GB), "
-                f"{_duration(e['time_s'])} on {e['cores']} cores")
-
-
-def _duration(seconds: float) -> str:
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
+                f"{duration(e['time_s'])} on {e['cores']} cores")
 
 
 # --- the inputs ------------------------------------------------------------------------------------
@@ -337,7 +329,7 @@ def preflight(config: dict, quiet: bool = False) -> Report:
         f"disk: {e['disk_gb']:.1f} GB (workspace + output; {e['free_gb']:.0f} GB free)",
         f"memory: {e['memory_gb']:.1f} GB at the peak (occlusion mesh of ~{human(e['mesh_points'])} points; "
         f"{e['memory_available_gb']:.0f} GB available)",
-        f"time: about {_duration(e['time_s'])} for a full run"]))
+        f"time: about {duration(e['time_s'])} for a full run"]))
     if e["disk_gb"] > e["free_gb"]:
         report.errors.append(f"the run needs about {e['disk_gb']:.0f} GB and {config['workspace']} has "
                              f"{e['free_gb']:.0f} GB free: free space, or set export.output_width")

@@ -20,7 +20,7 @@ import threading
 import time
 from typing import Callable, Iterable
 
-from rdc.log import console_stream, human
+from rdc.log import console_stream, duration, human
 
 LOG_EVERY_S = 30.0
 POLL_EVERY_S = 0.5
@@ -205,15 +205,6 @@ class RunClock:
     def left_text(self, running: str | None = None, elapsed_s: float = 0.0) -> str:
         left = self.left_s(running, elapsed_s)
         return "" if left is None else f"; the run: about {duration(left)} left"
-
-
-def duration(seconds: float) -> str:
-    """`40 s`, `7 min`, `1.5 h`: an estimate, rounded as one."""
-    if seconds < 90:
-        return f"{max(seconds, 1):.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
 
 
 HEARTBEAT_AFTER_S = 3.0
