@@ -108,6 +108,12 @@ def _reference_pose(truth: dict, name: str, centroid: np.ndarray) -> np.ndarray:
     return cam_from_world_matrix(reference[:3, :3], reference[:3, 3] - centroid)
 
 
+def _off_reference(pose: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
+    """(camera centre distance in mm, rotation angle in deg) between two cam_from_world poses."""
+    return (1000 * float(np.linalg.norm(camera_center(pose) - camera_center(reference))),
+            rotation_angle_deg(pose[:, :3], reference[:, :3]))
+
+
 def test_every_photo_is_posed_against_the_scan_and_confirmed(icl_run, capsys):
     """register_lidar's per-image poses (image_poses.json): each photo confirmed by correspondences
     it was not fitted on, its pose (the scan's own or the similarity's, whichever explains them)
@@ -118,9 +124,7 @@ def test_every_photo_is_posed_against_the_scan_and_confirmed(icl_run, capsys):
     images = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
     assert len(images) >= 4 and all(entry["status"] == "confirmed" for entry in images.values()), images
     for name, entry in sorted(images.items()):
-        pose, reference = np.asarray(entry["cam_from_lidar"]), _reference_pose(truth, name, centroid)
-        center_mm = 1000 * np.linalg.norm(camera_center(pose) - camera_center(reference))
-        angle = rotation_angle_deg(pose[:, :3], reference[:, :3])
+        center_mm, angle = _off_reference(np.asarray(entry["cam_from_lidar"]), _reference_pose(truth, name, centroid))
         with capsys.disabled():
             print(f"\nicl-nuim {name} posed against the scan ({entry['pose_from']}'s pose): {center_mm:.1f} mm, "
                   f"{angle:.3f} deg from its depth's registration; held-out correspondences "
@@ -159,9 +163,7 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
         moved = cam_from_world_matrix(reference[:, :3].T @ turn, camera_center(reference) + [0.03, -0.04, 0.0])
         photo = its.load_photo(ws / image.name, image.name, CameraModel.from_pycolmap(image.camera), moved)
         posed = image_poses.pose_image(photo, (cloud.xyz, cloud.rgb, spacing), moved, options)
-        pose = np.asarray(posed.cam_from_lidar)
-        center_mm = 1000 * np.linalg.norm(camera_center(pose) - camera_center(reference))
-        angle = rotation_angle_deg(pose[:, :3], reference[:, :3])
+        center_mm, angle = _off_reference(np.asarray(posed.cam_from_lidar), reference)
         with capsys.disabled():
             print(f"\nicl-nuim frame {frame} moved 5 cm / 1 deg, posed against the scan: {center_mm:.1f} mm, "
                   f"{angle:.3f} deg from its depth's registration ({posed.held_out_agree:.0%} of the held-out "
