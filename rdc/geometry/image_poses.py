@@ -200,8 +200,8 @@ def summary(poses: list[ImagePose]) -> dict:
             "posed_from_the_scan": sum(p.pose_from == "scan" for p in confirmed),
             "held_out_error_px_median": median([p.held_out_error_px for p in confirmed]),
             "start_error_px_median": median([p.start_error_px for p in confirmed if p.start_error_px is not None]),
-            "moved_m_median": median([p.moved_m for p in confirmed]),
-            "moved_deg_median": median([p.moved_deg for p in confirmed]),
+            "moved_m_median": median([p.moved_m for p in confirmed if p.pose_from == "scan"]),
+            "moved_deg_median": median([p.moved_deg for p in confirmed if p.pose_from == "scan"]),
             "sfm_contradicted": contradicted(confirmed),
             "unconfirmed": {p.name: p.reason for p in poses if p.status == "unconfirmed"},
             "without_evidence": {p.name: p.reason for p in poses if p.status == "no evidence"}}

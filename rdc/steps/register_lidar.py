@@ -204,8 +204,9 @@ def images_carry(summary: dict, options: dict) -> bool:
 def log_image_poses(summary: dict) -> None:
     log.info(f"{summary['confirmed']} of {summary['images']} images confirmed against the scan on their own, "
              f"{summary['posed_from_the_scan']} of them better posed by it than by the similarity"
-             + (f" (moved {summary['moved_m_median'] * 1000:.1f} mm, {summary['moved_deg_median']:.3f} deg median; "
-                f"held-out correspondences {summary['held_out_error_px_median']:.2f} px median)"
+             + (f" (those moved {summary['moved_m_median'] * 1000:.1f} mm, {summary['moved_deg_median']:.3f} deg "
+                "median)" if summary["posed_from_the_scan"] else "")
+             + (f"; held-out correspondences {summary['held_out_error_px_median']:.2f} px median"
                 if summary["confirmed"] else ""))
     if summary["sfm_contradicted"]:
         log.warning(f"the scan contradicts the SfM model: {summary['posed_from_the_scan']} of {summary['confirmed']} "
