@@ -29,15 +29,19 @@ def scene(tmp_path):
     return config
 
 
-def heavy_modules_after(argv: list[str]) -> list[str]:
-    """The heavy libraries loaded once `rdc ARGV` ran in a fresh interpreter."""
-    code = ("import contextlib, io, json, sys\nfrom rdc.cli import main\n"
-            "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
-            f"    main({argv!r})\n"
-            f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))")
+def heavy_modules_loaded_by(code: str) -> list[str]:
+    """The heavy libraries loaded once `code` ran in a fresh interpreter."""
+    code += f"\nimport json, sys\nprint(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     return json.loads(result.stdout.splitlines()[-1])
+
+
+def heavy_modules_after(argv: list[str]) -> list[str]:
+    """The heavy libraries loaded once `rdc ARGV` ran in a fresh interpreter."""
+    return heavy_modules_loaded_by("import contextlib, io\nfrom rdc.cli import main\n"
+                                   "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+                                   f"    main({argv!r})")
 
 
 @pytest.mark.parametrize("argv", [["steps"], ["run", "--help"], ["--help"], ["status", "--config", "SCENE"]])
@@ -113,10 +117,6 @@ def test_status_of_a_fresh_workspace(scene):
 def test_a_partial_read_digest_is_imported_from_where_it_is_defined(tmp_path):
     """sfm's partial read of videos/ (sampled_videos_digest, re-exported by rdc.io.metadata): the status
     of a done workspace computes it without importing pandas or scipy."""
-    code = ("import json, sys\nfrom rdc.steps.catalog import light_steps\n"
-            "sfm = next(s for s in light_steps() if s.name == 'sfm')\n"
-            f"sfm.partial_reads[0][1]({str(tmp_path)!r})\n"
-            f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr
-    assert json.loads(result.stdout) == []
+    assert heavy_modules_loaded_by("from rdc.steps.catalog import light_steps\n"
+                                   "sfm = next(s for s in light_steps() if s.name == 'sfm')\n"
+                                   f"sfm.partial_reads[0][1]({str(tmp_path)!r})") == []

@@ -112,13 +112,13 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
         if fitted is None:
             return _unconfirmed(photo.name, f"{fit.sum()} correspondences with the scan rendered at its pose "
                                 f"({window:g} px window), no pose with {options['min_inliers']} inliers",
-                                len(points2D), None, start, status="no evidence")
+                                len(points2D), status="no evidence")
         pose, fit_inliers = fitted, int(inliers.sum())
         inlier2D, inlier3D = points2D[fit][inliers], points3D[fit][inliers]
     held = np.arange(len(points2D)) % HELD_OUT_EVERY == 0
     if held.sum() < options["min_held_out"]:
         return _unconfirmed(photo.name, f"{held.sum()} held-out correspondences (need {options['min_held_out']})",
-                            len(points2D), None, start, status="no evidence")
+                            len(points2D), status="no evidence")
     threshold = options["pnp_max_error_px"]
     fitted_errors = _errors(photo, pose, points2D[held], points3D[held])
     start_errors = _errors(photo, start, points2D[held], points3D[held])
@@ -186,9 +186,8 @@ def clearly_better(fitted_errors: np.ndarray, start_errors: np.ndarray, threshol
     return float((fitted_errors <= threshold_px).mean()) > float((start_errors <= threshold_px).mean()) + 0.15
 
 
-def _unconfirmed(name: str, reason: str, count: int, pose, start, status: str = "unconfirmed") -> ImagePose:
-    return ImagePose(name, status, reason, None if pose is None else np.asarray(pose).tolist(), count, 0, 0,
-                     None, None, None, None)
+def _unconfirmed(name: str, reason: str, count: int, status: str = "unconfirmed") -> ImagePose:
+    return ImagePose(name, status, reason, None, count, 0, 0, None, None, None, None)
 
 
 def summary(poses: list[ImagePose]) -> dict:
@@ -225,5 +224,5 @@ def pose_image_unit(scan: tuple, unit: tuple) -> ImagePose:
     try:
         photo = its.load_photo(path, name, camera, cam_from_model)
     except OSError as error:
-        return _unconfirmed(name, str(error), 0, None, start)
+        return _unconfirmed(name, str(error), 0)
     return pose_image(photo, scan, np.asarray(start, float)[:3], options)  # a pose holds at any image size
