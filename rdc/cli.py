@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -283,7 +284,16 @@ def _cmd_eval_flow(args) -> int:
     return 0
 
 
+def _single_threaded_blas() -> None:
+    """rdc eval's work is its own kernels, one process per core: the BLAS libraries of numpy and
+    scipy (imported by numba) would only start a thread pool each, a quarter of the command's fixed
+    CPU cost on a small job. Set before numpy is imported; a user's own setting is kept."""
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def _cmd_eval(args) -> int:
+    _single_threaded_blas()
     if args.flow is not None:
         return _cmd_eval_flow(args)
     from rdc.eval.report import CLI_COLUMNS, evaluate

@@ -107,7 +107,7 @@ def test_demo_meets_the_ground_truth_thresholds(tmp_path):
     localized = sum(p["localized"] for p in report["poses"].values())
     frames = sum(p["frames"] for p in report["poses"].values())
     assert localized / frames >= 0.98
-    for name in ("demo_report.md", "report/summary.md", "report/log_ratio.png", "report/error_vs_fpv.png"):
+    for name in ("demo_report.md", "report/summary.md", "report/log_ratio.svg", "report/error_vs_fpv.svg"):
         assert (out / name).stat().st_size > 0
 
 

@@ -131,7 +131,7 @@ def test_report_on_folders_npz_and_kitti_png(dataset, tmp_path):
     assert summary["big"]["MRE"] == pytest.approx(0.05, rel=1e-5)  # resized back to the GT's size
     text = (out / "summary.md").read_text()
     assert "| noisy |" in text and "**" in text
-    for name in ("log_ratio.png", "error_vs_gt_depth.png", "error_map.png", "samples.png", "log_ratio.csv"):
+    for name in ("log_ratio.svg", "error_vs_gt_depth.svg", "error_map.svg", "samples.svg", "log_ratio.csv"):
         assert (out / name).stat().st_size > 0
     median = evaluate(root, {"noisy": noisy}, tmp_path / "median", scale="median")
     assert median["noisy"]["MRE"] < 1e-6
@@ -177,7 +177,7 @@ def test_fpv_wise_error_plot_and_its_distances(dataset, tmp_path):
     from rdc.eval.report import Prediction, read_fpv
 
     evaluate(root, {"pred": pred}, tmp_path / "report", fpv_file=fpv)
-    assert (tmp_path / "report" / "error_vs_fpv.png").stat().st_size > 0
+    assert (tmp_path / "report" / "error_vs_fpv.svg").stat().st_size > 0
     table = np.genfromtxt(tmp_path / "report" / "error_vs_fpv.csv", delimiter=",", names=True, dtype=None,
                           encoding=None)
     assert table["pixels"].sum() == sum(np.isfinite(gt).sum() for gt in gts)  # every scored pixel, none beyond

@@ -37,17 +37,19 @@ def test_default_workers_follow_the_frames_and_the_idle_cpus(monkeypatch):
     assert engine.auto_workers(20, requested=3) == 1
 
 
-def test_no_plots_gives_the_same_figures_without_matplotlib(small_set, tmp_path):
+def test_no_plots_gives_the_same_figures_and_neither_imports_matplotlib(small_set, tmp_path):
     with_plots = evaluate(small_set / "gt", {"p": small_set / "pred"}, tmp_path / "a", workers=1)
-    code = ("import json, sys\nfrom pathlib import Path\nfrom rdc.eval.report import evaluate\n"
-            f"s = evaluate(Path({str(small_set / 'gt')!r}), {{'p': Path({str(small_set / 'pred')!r})}}, "
-            f"Path({str(tmp_path / 'b')!r}), workers=1, draw_plots=False)\n"
-            "print(json.dumps({'matplotlib': 'matplotlib' in sys.modules}))")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr
-    assert json.loads(result.stdout.splitlines()[-1]) == {"matplotlib": False}
+    for out, plots in (("b", False), ("c", True)):  # the plots are SVG written by rdc.eval.svg
+        code = ("import json, sys\nfrom pathlib import Path\nfrom rdc.eval.report import evaluate\n"
+                f"s = evaluate(Path({str(small_set / 'gt')!r}), {{'p': Path({str(small_set / 'pred')!r})}}, "
+                f"Path({str(tmp_path / out)!r}), workers=1, draw_plots={plots})\n"
+                "print(json.dumps({'matplotlib': 'matplotlib' in sys.modules}))")
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+        assert json.loads(result.stdout.splitlines()[-1]) == {"matplotlib": False}
+    assert sorted(p.name for p in (tmp_path / "c").glob("*.svg")) == sorted(p.name for p in (tmp_path / "a").glob("*.svg"))
     same = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert same["predictors"] == json.loads((tmp_path / "a" / "summary.json").read_text())["predictors"]
-    assert with_plots["p"]["frames"] == 6 and list((tmp_path / "a").glob("*.png"))
-    assert not list((tmp_path / "b").glob("*.png")) and not list((tmp_path / "b").glob("*.csv"))
+    assert with_plots["p"]["frames"] == 6 and list((tmp_path / "a").glob("*.svg"))
+    assert not list((tmp_path / "b").glob("*.svg")) and not list((tmp_path / "b").glob("*.csv"))
     assert "Not drawn (`rdc eval --no-plots`)." in (tmp_path / "b" / "summary.md").read_text()
