@@ -129,6 +129,24 @@ class LocalExecutor:
         return "local" + (f", {self.workers} workers" if self.workers else "")
 
 
+def _refuse_closed_port(address: str) -> None:
+    """A tcp:// scheduler address where nothing listens is an error at once: the client would keep
+    retrying the refused connection for its whole timeout (a host that does not answer still waits)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address)
+    if parts.scheme != "tcp" or not parts.hostname or not parts.port:
+        return
+    try:
+        socket.create_connection((parts.hostname, parts.port), timeout=2).close()
+    except ConnectionRefusedError:
+        raise UserError(f"executor.address: no Dask scheduler answers at {address} (connection refused); start "
+                        f"one with `dask scheduler` and workers with `dask worker {address}`") from None
+    except OSError:
+        pass  # unreachable or slow to answer: the client's own timeout decides
+
+
 class DaskExecutor:
     kind = "dask"
 
@@ -141,6 +159,7 @@ class DaskExecutor:
         self.address = address
         self.cluster = None
         if address:
+            _refuse_closed_port(address)
             try:
                 self.client = Client(address, timeout="10s")
             except (OSError, TimeoutError) as exc:

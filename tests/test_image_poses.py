@@ -95,7 +95,7 @@ def test_a_photo_of_another_place_is_not_confirmed(small_scan_photo, shared_data
     foreign = tmp_path / path.name
     cv2.imwrite(str(foreign), cv2.resize(other, (camera.width, camera.height), interpolation=cv2.INTER_AREA))
     posed = image_poses.pose_image_unit(scan, (foreign, "pictures/dslr/foreign.jpg", camera, true_pose, true_pose,
-                                               OPTIONS))
+                                               OPTIONS, None))
     assert posed.status != "confirmed" and posed.reason
     registration = _write_registration(tmp_path / "registration", {"pictures/dslr/foreign.jpg": posed.as_dict()})
     assert ScanPoses(registration).photo("pictures/dslr/foreign.jpg", true_pose) is None  # no ground truth

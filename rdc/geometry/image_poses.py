@@ -219,10 +219,11 @@ def scan_state(xyz: np.ndarray, rgb: np.ndarray, spacing_m: float) -> tuple:
 
 
 def pose_image_unit(scan: tuple, unit: tuple) -> ImagePose:
-    """An executor unit: (image path, name, CameraModel, cam_from_model, start cam_from_lidar, options)."""
-    path, name, camera, cam_from_model, start, options = unit
+    """An executor unit: (image path, name, CameraModel, cam_from_model, start cam_from_lidar, options,
+    its Photo with features or None)."""
+    path, name, camera, cam_from_model, start, options, photo = unit
     try:
-        photo = its.load_photo(path, name, camera, cam_from_model)
+        photo = photo or its.load_photo(path, name, camera, cam_from_model)
     except OSError as error:
         return _unconfirmed(name, str(error), 0)
     return pose_image(photo, scan, np.asarray(start, float)[:3], options)  # a pose holds at any image size

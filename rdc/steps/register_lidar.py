@@ -108,7 +108,7 @@ def run(ctx: Context) -> None:
         verdict["status"] = "weak"
         verdict["reasons"].append(f"a different registration explains the photos almost as well (margin "
                                   f"{margin:.0%} < {section['global_min_margin']:.0%})")
-    images = pose_images(ctx, reconstruction, scan, Sim3.from_matrix(transform), options) \
+    images = pose_images(ctx, reconstruction, scan, Sim3.from_matrix(transform), options, photos) \
         if section["image_poses"] and scan is not None and fitted else None
     if images is not None:
         report["images"] = image_poses.summary(images)
@@ -170,17 +170,19 @@ def write_failed_search(ctx: Context, tried: dict) -> Path:
 
 
 def pose_images(ctx: Context, reconstruction: pycolmap.Reconstruction, scan: tuple, sim: Sim3,
-                options: dict) -> list[image_poses.ImagePose]:
+                options: dict, photos: dict) -> list[image_poses.ImagePose]:
     """Every registered image (photos and the videos' SfM frames) posed against the scan on its own,
-    from where the similarity puts it; the images are the executor's units."""
+    from where the similarity puts it; the images are the executor's units (those of `photos`, the
+    registration's check, with the features already found)."""
     units = []
     for image_id in sorted(reconstruction.reg_image_ids(), key=lambda i: reconstruction.image(i).name):
         image = reconstruction.image(image_id)
         cam_from_model = np.asarray(image.cam_from_world().matrix())
         units.append((ctx.workspace.root / image.name, image.name, CameraModel.from_pycolmap(image.camera),
-                      cam_from_model, sim.transform_cam_from_world(cam_from_model), options))
+                      cam_from_model, sim.transform_cam_from_world(cam_from_model), options,
+                      photos.get(image.name)))
     setup = Setup(image_poses.scan_state, scan)
-    results = ctx.executor.map(image_poses.pose_image_unit, units, setup, 1, ordered=True)
+    results = ctx.executor.map(image_poses.pose_image_unit, units, setup, ctx.section["image_workers"], ordered=True)
     return list(ctx.progress(results, "images posed against the scan", total=len(units), unit="image"))
 
 
