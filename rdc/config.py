@@ -165,7 +165,7 @@ SCHEMA: dict[str, Any] = {
                             "frames follow the confirmed frames of their video); false: the similarity alone"),
         "image_min_held_out": _opt(5, int, "held-out correspondences (never fitted) an image needs to be "
                                    "confirmed against the scan", min=1),
-        "image_workers": _opt(0, int, "images posed against the scan in parallel processes (0: one per core; "
+        "image_workers": _opt(1, int, "images posed against the scan in parallel processes (0: one per core; "
                               "each image's poses are the same whatever the count)", min=0),
         "icp_min_points": _opt(500, int, "the ICP runs only when the reconstruction has this many reliable "
                                "points (fewer: the photos alone register it)", min=20),

@@ -250,7 +250,9 @@ def test_a_video_that_never_registers_is_named_and_the_rest_continues(synth_smal
     ws = Path(synth_small_localized["workspace"])
     copy = tmp_path / "workspace"
     copy.mkdir()
-    for item in ("sfm", "georegistered", "pictures", "videos", "sampling", "lidar", ".rdc"):
+    # the session's localization comes too: the step keeps the two videos localized against this model
+    # (as a rerun after adding a video does) and localizes the new one, which fails
+    for item in ("sfm", "georegistered", "pictures", "videos", "sampling", "lidar", "localized", ".rdc"):
         shutil.copytree(ws / item, copy / item, symlinks=True)
     shutil.copy(ws / "centroid.txt", copy / "centroid.txt")
     import cv2
@@ -267,9 +269,10 @@ def test_a_video_that_never_registers_is_named_and_the_rest_continues(synth_smal
     table["location_valid"] = False
     table.to_csv(noise_dir / "metadata.csv", index=False)
     config = dict(synth_small_localized, workspace=str(copy))
-    with caplog.at_level("WARNING", logger="rdc"):
+    with caplog.at_level("INFO", logger="rdc"):
         Pipeline(config).run(only="localize_videos")
     assert "noise: no frame could be registered" in caplog.text
+    assert "flight_orbit: localized before against the same model, kept" in caplog.text
     assert len((copy / "localized" / "noise" / "failed.txt").read_text().split()) == 12
     orbit = pd.read_csv(copy / "localized" / "flight_orbit" / "localization.csv")
     assert (orbit.source != "failed").sum() >= 58
