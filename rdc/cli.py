@@ -485,8 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "per 1,000 frames; a small job or a busy machine is scored in this process)")
     ev.add_argument("--executor", metavar="WHERE", help="score on a Dask cluster: dask (a LocalCluster here) or a "
                     "scheduler's address tcp://host:8786; the dataset and predictions on a file system the workers see")
-    ev.add_argument("--no-plots", action="store_true", help="summary.json and summary.md only, no PNG plots nor "
-                    "their CSVs (matplotlib not imported: about 2 CPU s less, for scripts that read the figures)")
+    ev.add_argument("--no-plots", action="store_true", help="summary.json and summary.md only, no SVG plots nor "
+                    "their CSVs (for scripts that read the figures)")
     ev.add_argument("--out", default="report", help="report folder")
     ev.set_defaults(func=_cmd_eval)
 

@@ -40,7 +40,7 @@ def evaluate(dataset: Path, predictions: dict[str, Path], out: Path, list_file: 
     """Score every predictor (and reference predictor) and write the report into `out`; returns
     {name: overall metrics and counts}. None options take the protocol's default; `executor` (from
     rdc.executor) a Dask one to score the frames' chunks on its workers; without `draw_plots`, summary.json
-    and summary.md only (no PNG nor CSV of the plots, matplotlib not imported)."""
+    and summary.md only (no SVG nor CSV of the plots)."""
     settings = resolve_settings(protocol, min_depth, max_depth, crop, align, align_per, invalid, scale, ranges,
                                 gt_pixels)
     dataset, out = Path(dataset), Path(out)
