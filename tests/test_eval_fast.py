@@ -1,5 +1,6 @@
 """`rdc eval`'s fixed cost (issue 27): workers only when the job and the idle CPUs call for them, plots
-only when asked; the figures the same to the last bit either way. Timings: benchmarks/eval.py --fixed-cost."""
+written without matplotlib; the figures the same to the last bit either way. Timings:
+benchmarks/eval.py --fixed-cost."""
 
 import json
 import subprocess
