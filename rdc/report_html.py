@@ -110,7 +110,8 @@ def _esc(value) -> str:
 def data_uri(path: Path) -> str | None:
     if not path.is_file():
         return None
-    kind = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".svg": "image/svg+xml"}.get(path.suffix.lower(), "image/png")
+    kinds = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".svg": "image/svg+xml"}
+    kind = kinds.get(path.suffix.lower(), "image/png")
     return f"data:{kind};base64,{base64.b64encode(path.read_bytes()).decode()}"
 
 

@@ -48,7 +48,8 @@ def test_no_plots_gives_the_same_figures_and_neither_imports_matplotlib(small_se
         result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
         assert result.returncode == 0, result.stderr
         assert json.loads(result.stdout.splitlines()[-1]) == {"matplotlib": False}
-    assert sorted(p.name for p in (tmp_path / "c").glob("*.svg")) == sorted(p.name for p in (tmp_path / "a").glob("*.svg"))
+    plots = [sorted(p.name for p in (tmp_path / out).glob("*.svg")) for out in ("a", "c")]
+    assert plots[0] == plots[1] and len(plots[0]) >= 4
     same = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert same["predictors"] == json.loads((tmp_path / "a" / "summary.json").read_text())["predictors"]
     assert with_plots["p"]["frames"] == 6 and list((tmp_path / "a").glob("*.svg"))
