@@ -6,7 +6,6 @@ own script (rdc.report_html.SCRIPT)."""
 
 from __future__ import annotations
 
-import base64
 import json
 from pathlib import Path
 
@@ -35,12 +34,9 @@ def frames_to_show(depth_root: Path, budget: int = FRAME_BUDGET) -> list[tuple[s
 
 
 def jpeg_uri(rgb: np.ndarray, width: int = PANEL_WIDTH) -> str:
-    import cv2
+    from rdc.eval.svg import fit_width, image_uri  # cv2: imported where a page is written, not by the CLI
 
-    height = round(rgb.shape[0] * width / rgb.shape[1])
-    small = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA) if rgb.shape[1] > width else rgb
-    _, data = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    return f"data:image/jpeg;base64,{base64.b64encode(data.tobytes()).decode()}"
+    return image_uri(fit_width(rgb, width), jpeg=True, quality=JPEG_QUALITY)
 
 
 def depth_limits(occlusion_m: np.ndarray, depth_m: np.ndarray) -> tuple[float, float]:

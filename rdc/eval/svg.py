@@ -20,8 +20,8 @@ CHAR_W = 6.6  # mean width of a 12 px character, for the layout
 
 
 def log_ticks(lo: float, hi: float) -> list[float]:
-    """The finest of 1-1.5-2-3-5-7, 1-2-5, 1-3 or decade ticks with at most 9 between lo and hi (the
-    two ends when none falls between)."""
+    """The finest of 1-1.5-2-3-5-7, 1-2-5, 1-3 or decade ticks with at most 9 between lo and hi (round
+    linear ticks when fewer than two fall between, on a span narrower than 1-1.5)."""
     decades = range(math.floor(math.log10(lo)), math.ceil(math.log10(hi)) + 1)
     for subs in ((1, 1.5, 2, 3, 5, 7), (1, 2, 5), (1, 3), (1,)):
         ticks = [s * 10.0 ** d for d in decades for s in subs if lo <= s * 10.0 ** d <= hi]
@@ -35,8 +35,8 @@ def linear_ticks(lo: float, hi: float, most: int = 8) -> list[float]:
     if not hi > lo:
         return [lo]
     raw = (hi - lo) / most
-    step = next(m * 10.0 ** math.floor(math.log10(raw)) for m in (1, 2, 5, 10)
-                if m * 10.0 ** math.floor(math.log10(raw)) >= raw)
+    power = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * power for m in (1, 2, 5, 10) if m * power >= raw)
     first = math.ceil(lo / step - 1e-9)
     return [k * step for k in range(first, math.floor(hi / step + 1e-9) + 1)]
 
@@ -45,10 +45,10 @@ def tick_label(value: float) -> str:
     return f"{value:.3g}"
 
 
-def _text(x, y, text, size=12, anchor="start", colour="#000", rotate: float | None = None, weight="normal") -> str:
+def _text(x, y, text, size=12, anchor="start", colour="#000", rotate: float | None = None) -> str:
     turn = f' transform="rotate({rotate:g} {x:.1f} {y:.1f})"' if rotate is not None else ""
-    return (f'<text x="{x:.1f}" y="{y:.1f}" font-size="{size}" text-anchor="{anchor}" fill="{colour}" '
-            f'font-weight="{weight}"{turn}>{html.escape(str(text))}</text>')
+    return (f'<text x="{x:.1f}" y="{y:.1f}" font-size="{size}" text-anchor="{anchor}" fill="{colour}"'
+            f'{turn}>{html.escape(str(text))}</text>')
 
 
 def _document(width: float, height: float, body: list[str]) -> str:
@@ -224,9 +224,10 @@ def colour_mapped(values: np.ndarray, vmin: float, vmax: float, colormap: int, b
     return rgb
 
 
-def image_uri(rgb: np.ndarray, jpeg: bool = False) -> str:
+def image_uri(rgb: np.ndarray, jpeg: bool = False, quality: int = 88) -> str:
+    """An RGB image as a PNG (or JPEG at `quality`) data URI."""
     ok, data = cv2.imencode(".jpg" if jpeg else ".png", np.ascontiguousarray(rgb[:, :, ::-1]),
-                            [cv2.IMWRITE_JPEG_QUALITY, 88] if jpeg else [cv2.IMWRITE_PNG_COMPRESSION, 3])
+                            [cv2.IMWRITE_JPEG_QUALITY, quality] if jpeg else [cv2.IMWRITE_PNG_COMPRESSION, 3])
     kind = "jpeg" if jpeg else "png"
     return f"data:image/{kind};base64,{base64.b64encode(data.tobytes()).decode()}"
 
