@@ -104,6 +104,9 @@ SCHEMA: dict[str, Any] = {
         "min_keypoints": _opt(1000, int, "a camera whose images give fewer SIFT keypoints at COLMAP's "
                               "default threshold is extracted with a lower one (weak texture)", min=0),
         "min_model_size": _opt(10, int, "models with fewer images are reported as failed", min=3),
+        "pose_against_scan": _opt(True, bool, "when the reconstruction fails, go on without a model: "
+                                  "register_lidar poses each photo against the coloured scan on its own "
+                                  "(its known intrinsics, the scanner's positions); false: stop"),
         "final_bundle_adjustment": _opt(True, bool, "a global bundle adjustment of the largest model"),
         "refine_principal_point": _opt(True, bool, "let the final bundle adjustment refine principal "
                                        "points (many images constrain them; a fixed centre biases poses)"),

@@ -86,10 +86,15 @@ def correspondences(photo: its.Photo, scan: tuple, cam_from_lidar: np.ndarray, w
     pairs = its.match_near(photo.keypoints, photo.descriptors, keypoints, descriptors, window_px)
     if not len(pairs):
         return np.zeros((0, 2)), np.zeros((0, 3))
-    focal = float(photo.camera.calibration_matrix()[0, 0])
-    half = int(np.clip(np.ceil(0.5 * focal * spacing_m / max(np.median(view.depth_m[np.isfinite(view.depth_m)]), 1e-6)), 1, 4)) + 1
-    points3D, lifted = lift_to_surface(view, xyz, keypoints[pairs[:, 1]], half)
+    points3D, lifted = lift_to_surface(view, xyz, keypoints[pairs[:, 1]], lift_window_px(view, photo.camera, spacing_m))
     return photo.keypoints[pairs[:, 0]][lifted], points3D
+
+
+def lift_window_px(view: ScanView, camera, spacing_m: float) -> int:
+    """The half window of scan points a feature is lifted from: about a point spacing, 2-5 px."""
+    focal = float(camera.calibration_matrix()[0, 0])
+    depth = max(float(np.median(view.depth_m[np.isfinite(view.depth_m)])), 1e-6) if np.isfinite(view.depth_m).any() else 1.0
+    return int(np.clip(np.ceil(0.5 * focal * spacing_m / depth), 1, 4)) + 1
 
 
 def _errors(photo: its.Photo, cam_from_lidar: np.ndarray, points2D: np.ndarray, points3D: np.ndarray) -> np.ndarray:
@@ -101,8 +106,9 @@ def _errors(photo: its.Photo, cam_from_lidar: np.ndarray, points2D: np.ndarray, 
 
 
 def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
-               windows: tuple[float, ...] = (16.0, 8.0)) -> ImagePose:
-    """One image against the scan, from `start` (its cam_from_lidar through the similarity)."""
+               windows: tuple[float, ...] = (16.0, 8.0), start_is_fitted: bool = False) -> ImagePose:
+    """One image against the scan, from `start` (its cam_from_lidar through the similarity, or a
+    rough pose against the scan itself where `start_is_fitted`: the fitted pose is then taken)."""
     pose, fit_inliers, points2D, points3D = np.asarray(start, float)[:3], 0, np.zeros((0, 2)), np.zeros((0, 3))
     for window in windows:
         points2D, points3D = correspondences(photo, scan, pose, window)
@@ -110,21 +116,22 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
         fitted, inliers = its.pose_from_correspondences(points2D[fit], points3D[fit], photo.camera,
                                                         options["pnp_max_error_px"], options["min_inliers"])
         if fitted is None:
-            return _unconfirmed(photo.name, f"{fit.sum()} correspondences with the scan rendered at its pose "
+            return not_posed(photo.name, f"{fit.sum()} correspondences with the scan rendered at its pose "
                                 f"({window:g} px window), no pose with {options['min_inliers']} inliers",
                                 len(points2D), status="no evidence")
         pose, fit_inliers = fitted, int(inliers.sum())
         inlier2D, inlier3D = points2D[fit][inliers], points3D[fit][inliers]
     held = np.arange(len(points2D)) % HELD_OUT_EVERY == 0
     if held.sum() < options["min_held_out"]:
-        return _unconfirmed(photo.name, f"{held.sum()} held-out correspondences (need {options['min_held_out']})",
+        return not_posed(photo.name, f"{held.sum()} held-out correspondences (need {options['min_held_out']})",
                             len(points2D), status="no evidence")
     threshold = options["pnp_max_error_px"]
     fitted_errors = _errors(photo, pose, points2D[held], points3D[held])
     start_errors = _errors(photo, start, points2D[held], points3D[held])
     fit_share = fit_inliers / max(int((~held).sum()), 1)
     significance = move_significance(photo.camera, pose, np.asarray(start, float)[:3], inlier2D, inlier3D)
-    from_scan = clearly_better(fitted_errors, start_errors, threshold) and significance > SIGNIFICANT_MOVE
+    from_scan = start_is_fitted or (clearly_better(fitted_errors, start_errors, threshold)
+                                    and significance > SIGNIFICANT_MOVE)
     if not from_scan:
         pose, fitted_errors = np.asarray(start, float)[:3], start_errors  # the similarity's pose is as good
     agree = fitted_errors <= threshold
@@ -186,7 +193,8 @@ def clearly_better(fitted_errors: np.ndarray, start_errors: np.ndarray, threshol
     return float((fitted_errors <= threshold_px).mean()) > float((start_errors <= threshold_px).mean()) + 0.15
 
 
-def _unconfirmed(name: str, reason: str, count: int, status: str = "unconfirmed") -> ImagePose:
+def not_posed(name: str, reason: str, count: int, status: str = "unconfirmed") -> ImagePose:
+    """An image with no pose: why, and how many correspondences there were."""
     return ImagePose(name, status, reason, None, count, 0, 0, None, None, None, None)
 
 
@@ -225,5 +233,5 @@ def pose_image_unit(scan: tuple, unit: tuple) -> ImagePose:
     try:
         photo = photo or its.load_photo(path, name, camera, cam_from_model)
     except OSError as error:
-        return _unconfirmed(name, str(error), 0)
+        return not_posed(name, str(error), 0)
     return pose_image(photo, scan, np.asarray(start, float)[:3], options)  # a pose holds at any image size

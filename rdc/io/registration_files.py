@@ -158,21 +158,27 @@ def json_default(value):
     raise TypeError(f"not JSON serializable: {type(value)}")
 
 
-def write_image_overlays(folder: Path, root: Path, reconstruction: pycolmap.Reconstruction, images: list,
-                         scan: tuple, sim: Sim3) -> None:
+def model_cameras_and_poses(reconstruction: pycolmap.Reconstruction, sim: Sim3) -> tuple[dict, dict]:
+    """({name: CameraModel}, {name: cam_from_lidar through `sim`}) of a model's registered images."""
+    images = [reconstruction.image(i) for i in reconstruction.reg_image_ids()]
+    return ({image.name: CameraModel.from_pycolmap(image.camera) for image in images},
+            {image.name: sim.transform_cam_from_world(np.asarray(image.cam_from_world().matrix())) for image in images})
+
+
+def write_image_overlays(folder: Path, root: Path, images: list, scan: tuple, cameras: dict, starts: dict) -> None:
     """Photo | scan rendered at its pose | blend for the images posed against the scan: the worst,
     median and best confirmed (by the held-out correspondences' agreement) and up to three that
-    were not confirmed, at the pose they were judged at (their own, else the similarity's)."""
+    were not confirmed, at the pose they were judged at (their own, else `starts`'; none: skipped)."""
     confirmed = sorted((p for p in images if p.status == "confirmed"), key=lambda p: p.held_out_agree)
     picks = [confirmed[0], confirmed[len(confirmed) // 2], confirmed[-1]] if confirmed else []
     picks += [p for p in images if p.status != "confirmed"][:3]
     folder.mkdir(parents=True, exist_ok=True)
     xyz, rgb, spacing = scan
     for rank, posed in enumerate({p.name: p for p in picks}.values()):
-        image = reconstruction.find_image_with_name(posed.name)
-        camera, _ = its.scaled_camera(CameraModel.from_pycolmap(image.camera))
-        pose = np.asarray(posed.cam_from_lidar) if posed.cam_from_lidar is not None else \
-            sim.transform_cam_from_world(np.asarray(image.cam_from_world().matrix()))
+        pose = np.asarray(posed.cam_from_lidar) if posed.cam_from_lidar is not None else starts.get(posed.name)
+        if pose is None or posed.name not in cameras:
+            continue
+        camera, _ = its.scaled_camera(cameras[posed.name])
         gray = cv2.imread(str(Path(root) / posed.name), cv2.IMREAD_GRAYSCALE)
         if gray is None:
             continue

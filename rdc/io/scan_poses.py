@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from rdc.geometry.camera import CameraModel
 from rdc.geometry.poses import cam_from_world_matrix, camera_center
 from rdc.geometry.sim3 import Sim3
 from rdc.io.colmap import model_poses
@@ -76,6 +77,26 @@ class ScanPoses:
             return {n: p for n, p in zip(names, self.video(names, [poses[n] for n in names])) if p is not None}
         photos = {n: self.photo(n, poses[n]) for n in names}
         return {n: p for n, p in photos.items() if p is not None}
+
+    def photo_groups(self, reconstruction) -> dict[str, list[tuple[str, CameraModel, np.ndarray]]]:
+        """{group: [(image name, camera, cam_from_lidar)] by name} of every photo with a pose: the
+        model's (without the unconfirmed) and those posed against the scan with no model holding
+        them (the SfM made none; image_poses.json carries their camera)."""
+        poses = self.of_model(reconstruction, video=False)
+        frames = [(name, CameraModel.from_pycolmap(reconstruction.find_image_with_name(name).camera), pose)
+                  for name, pose in poses.items()]
+        frames += [frame for frame in self.without_model() if frame[0] not in poses]
+        groups: dict[str, list] = {}
+        for frame in sorted(frames, key=lambda f: f[0]):
+            if frame[0].startswith("pictures/"):
+                groups.setdefault(frame[0].split("/")[1], []).append(frame)
+        return dict(sorted(groups.items()))
+
+    def without_model(self) -> list[tuple[str, CameraModel, np.ndarray]]:
+        """[(image name, camera, cam_from_lidar)] of the confirmed images that image_poses.json gives
+        a camera: those posed against the scan with no model holding them."""
+        return [(name, CameraModel.from_dict(entry["camera"]), np.asarray(entry["cam_from_lidar"], float))
+                for name, entry in sorted(self.images.items()) if "camera" in entry and entry["status"] == "confirmed"]
 
     def unconfirmed(self) -> list[str]:
         return sorted(n for n, entry in self.images.items() if entry["status"] != "confirmed")

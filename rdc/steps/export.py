@@ -33,7 +33,6 @@ from rdc.formats.flow_files import export_flow, flow_bytes
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.sim3 import Sim3
 from rdc.io.cameras import read_camera_yaml, write_camera_yaml
-from rdc.io.colmap import photo_groups
 from rdc.io.dataset_yaml import FILE as DATASET_YAML, describe, write_dataset_yaml
 from rdc.io.metadata import read_table
 from rdc.io.poses import write_poses_txt
@@ -180,13 +179,11 @@ def video_sequences(ctx: Context, scan_poses: ScanPoses) -> list[dict]:
 def photo_sequences(ctx: Context, model: pycolmap.Reconstruction, scan_poses: ScanPoses) -> list[dict]:
     """export_sequence's arguments for every photo group of the model, without the photos that
     register_lidar could not confirm against the scan (dataset.yaml names them)."""
-    ws, all_poses = ctx.workspace.root, scan_poses.of_model(model, video=False)
-    groups = {group: [n for n in names if n in all_poses] for group, names in photo_groups(model).items()}
-    return [dict(name=group, names=[Path(n).stem for n in names], images=[ws / n for n in names],
-                 poses=[all_poses[n] for n in names],
-                 camera=CameraModel.from_pycolmap(model.find_image_with_name(names[0]).camera),
+    ws = ctx.workspace.root
+    return [dict(name=group, names=[Path(n).stem for n, _, _ in frames], images=[ws / n for n, _, _ in frames],
+                 poses=[pose for _, _, pose in frames], camera=frames[0][1],
                  depth_dir=ctx.read("depth") / group, table=None, status=None, fps=PHOTO_VIDEO_FPS)
-            for group, names in groups.items() if names]
+            for group, frames in scan_poses.photo_groups(model).items()]
 
 
 def estimated_bytes(sequence: dict, section: dict) -> int:
@@ -245,7 +242,7 @@ def run(ctx: Context) -> None:
         with StagedFolder(output) as stage:
             units = [(stage, sequence, ctx.section) for sequence in sequences]
             exported.update(ctx.executor.map(_export_unit, units, workers=1, ordered=True))
-            groups = photo_groups(model)
+            groups = {s["name"]: s["names"] for s in sequences if s["table"] is None}
             flow_and_formats(ctx, stage, sequences, groups)
             kinds = {name: ("photos" if name in groups else "video", count) for name, count in exported.items()}
             description = describe_dataset(ctx, kinds, lidar_from_model)

@@ -40,6 +40,7 @@ from rdc.geometry.sim3 import Sim3
 from rdc.geometry.tiled_mesh import footprint_subsample_index, tile_point_budget, tiled_graph_cut
 from rdc.io.colmap import write_fused_vis
 from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud, write_ply
+from rdc.io.scan_poses import ScanPoses
 from rdc.step import Context, Step
 
 log = logging.getLogger("rdc.occlusion_mesh")
@@ -58,11 +59,13 @@ def reconstruction_visibility(reconstruction: pycolmap.Reconstruction, lidar_fro
         offsets.append(len(ids))
     centers = {image_id: lidar_from_model.apply(reconstruction.image(image_id).projection_center())
                for image_id in reconstruction.reg_image_ids()}
-    return lidar_from_model.apply(np.array(xyz)), np.array(offsets), np.array(ids, int), centers
+    return lidar_from_model.apply(np.array(xyz).reshape(-1, 3)), np.array(offsets), np.array(ids, int), centers
 
 
 def transfer_visibility(cloud_xyz, model_xyz, offsets, ids, max_distance):
     """For each cloud point, the observing images of its nearest model point (CSR; empty if far)."""
+    if not len(model_xyz):
+        return np.zeros(len(cloud_xyz) + 1, int), np.zeros(0, int)
     distance, nearest = cKDTree(model_xyz).query(cloud_xyz, distance_upper_bound=max_distance, workers=-1)
     found = np.isfinite(distance)
     counts = np.zeros(len(cloud_xyz), int)
@@ -103,6 +106,13 @@ def model_views(reconstruction: pycolmap.Reconstruction, lidar_from_model: Sim3,
         views.append((image_id, CameraModel.from_pycolmap(image.camera), pose, -pose[:, :3].T @ pose[:, 3],
                       image.name))
     return views
+
+
+def views_beyond_model(scan_poses: ScanPoses, first_id: int) -> list:
+    """model_views of the photos posed against the scan with no model holding them (the SfM made
+    none), numbered from `first_id` on."""
+    return [(first_id + k, camera, pose, -pose[:, :3].T @ pose[:, 3], name)
+            for k, (name, camera, pose) in enumerate(scan_poses.without_model())]
 
 
 def video_frame_views(trajectories: Path, lidar_from_model: Sim3, max_frames: int, first_id: int) -> list:
@@ -244,7 +254,12 @@ def mesh_input(ctx: Context, section, resolution):
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
     reconstruction = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     model_xyz, model_offsets, model_ids, centers = reconstruction_visibility(reconstruction, lidar_from_model)
-    subsample = footprint_subsample_index(cloud.xyz, resolution, *camera_footprints(reconstruction, lidar_from_model),
+    beyond = views_beyond_model(ScanPoses(ctx.read("registration")), max(list(reconstruction.images.keys()), default=0) + 1)
+    footprint_centers, footprint_focal = camera_footprints(reconstruction, lidar_from_model)
+    footprint_centers = np.vstack([footprint_centers] + [view[3][None] for view in beyond])
+    footprint_focal = np.concatenate([footprint_focal] + [[np.diag(view[1].calibration_matrix())[:2].max()]
+                                                          for view in beyond])
+    subsample = footprint_subsample_index(cloud.xyz, resolution, footprint_centers, footprint_focal,
                                           section["footprint_px"], section["max_coarsening"])
     log.info(f"{len(subsample)} of {len(cloud)} cloud points to mesh (voxels of {section['footprint_px']:g} px "
              f"of the nearest camera, {resolution:.3g} to {resolution * section['max_coarsening']:.3g} m)")
@@ -258,7 +273,10 @@ def mesh_input(ctx: Context, section, resolution):
         log.info(f"{len(model_xyz)} reconstruction points for {len(points)} cloud points: visibility from the "
                  "cameras directly too (occlusion_mesh.camera_visibility)")
         views = model_views(reconstruction, lidar_from_model, section["camera_visibility_images"])
+        views += spread(beyond, max(section["camera_visibility_images"] - len(views), 0))
         offsets, ids = merge_visibility(offsets, ids, *direct_visibility(points, views, resolution, ctx.progress))
+        centers.update({view[0]: view[3] for view in beyond})
+        frame_names.update({view[0]: view[4] for view in beyond})
     if section["video_frames"] > 0:  # the localized frames beyond the SfM's: issue 14's visibility
         views = video_frame_views(ctx.read("trajectories"), lidar_from_model, section["video_frames"],
                                   max(centers, default=0) + 1)

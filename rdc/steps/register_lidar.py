@@ -29,7 +29,7 @@ import pycolmap
 
 from rdc.errors import UserError
 from rdc.executor import Setup
-from rdc.geometry import image_poses
+from rdc.geometry import image_poses, scan_views
 from rdc.geometry import image_to_scan as its
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.cloud_ops import median_spacing, registration_target
@@ -39,8 +39,8 @@ from rdc.geometry.sim3 import Sim3
 from rdc.io.meshlab import write_mlp
 from rdc.io.pointcloud import read_point_cloud, write_ply
 from rdc.io.scan_poses import IMAGE_POSES
-from rdc.io.registration_files import (json_default, load_photos, model_points, plot_report, read_manual_matrix,
-                                       scan_appearance, write_image_overlays, write_overlays)
+from rdc.io.registration_files import (json_default, load_photos, model_cameras_and_poses, model_points, plot_report,
+                                       read_manual_matrix, scan_appearance, write_image_overlays, write_overlays)
 from rdc.step import Context, Step
 from rdc.workspace import remove_path
 
@@ -60,6 +60,9 @@ def run(ctx: Context) -> None:
     source_xyz, source_rgb = model_points(reconstruction)
     if ctx.config["lidar"] == "none":
         return run_without_lidar(ctx, source_xyz, source_rgb, georegistered)
+    models = json.loads((ctx.read("sfm") / "models.json").read_text())
+    if models.get("failed"):
+        return run_without_model(ctx, models)
     if len(source_xyz) < 20:
         raise UserError(f"the reconstruction has {len(source_xyz)} reliable points: too few to register")
     manual = read_manual_matrix(Path(section["manual_matrix"])) if section["manual_matrix"] else None
@@ -125,8 +128,8 @@ def run(ctx: Context) -> None:
     write_outputs(ctx, out, transform, report, quality, source_xyz, source_rgb, photos, scan)
     if images is not None:
         write_image_poses(out, images, transform)
-        write_image_overlays(out / "overlays", ctx.workspace.root, reconstruction, images, scan,
-                             Sim3.from_matrix(transform))
+        write_image_overlays(out / "overlays", ctx.workspace.root, images, scan,
+                             *model_cameras_and_poses(reconstruction, Sim3.from_matrix(transform)))
     if verdict["status"] != "strong":
         message = weak_message(verdict, ctx.read("registration").parent / REJECTED)
         carried = images is not None and report["images"]["carry_a_weak_similarity"]
@@ -226,9 +229,11 @@ def log_image_poses(summary: dict) -> None:
                  "videos follow the confirmed frames")
 
 
-def write_image_poses(out: Path, images: list, transform: np.ndarray) -> None:
-    (out / IMAGE_POSES).write_text(json.dumps({"lidar_from_model": np.asarray(transform).tolist(),
-                                               "images": {p.name: p.as_dict() for p in images}},
+def write_image_poses(out: Path, images: list, transform: np.ndarray, cameras: dict | None = None) -> None:
+    """image_poses.json; `cameras` ({name: CameraModel dict}) for the images no model holds."""
+    entries = {p.name: {**p.as_dict(), **({"camera": cameras[p.name]} if cameras and p.name in cameras else {})}
+               for p in images}
+    (out / IMAGE_POSES).write_text(json.dumps({"lidar_from_model": np.asarray(transform).tolist(), "images": entries},
                                               indent=1, default=json_default))
 
 
@@ -258,6 +263,91 @@ def run_without_lidar(ctx: Context, source_xyz, source_rgb, georegistered: bool)
     log.info(f"no lidar: {len(source_xyz)} reconstruction points are the ground-truth cloud")
 
 
+def run_without_model(ctx: Context, models: dict) -> None:
+    """The SfM made no model: each photo posed against the scan on its own, from candidate views
+    where the scanner stood, then from where the photos confirmed stand (rdc.geometry.scan_views).
+    The images' poses are in the scan's frame: the similarity is the identity."""
+    section, options = ctx.section, image_options(ctx.section)
+    cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
+    appearance = scan_appearance(cloud)
+    failure = f"sfm: {models['failed']}"
+    if appearance is None:
+        raise UserError(f"{failure}, and the scan has neither colour nor intensity to pose the photos against: "
+                        "add photos that overlap more, or give a coloured scan")
+    if cloud.sensor is None or not np.isfinite(cloud.sensor).all(axis=1).any():
+        raise UserError(f"{failure}, and the scan does not say where the scanner stood (sensor_x/y/z, a trajectory "
+                        "or prepare_lidar.sensor_positions): there is no view of it to pose the photos from")
+    spacing = json.loads((ctx.read("lidar") / "summary.json").read_text())["median_spacing_m"]
+    scan = (cloud.xyz, appearance, spacing)
+    cameras = {n: c for n, c in models["not_registered_cameras"].items() if n.startswith("pictures/")}
+    known = {n: CameraModel.from_dict(c) for n, c in cameras.items() if c["known"]}
+    images = {n: image_poses.not_posed(n, "its intrinsics are unknown: give its group a camera.yaml", 0, "no evidence")
+              for n in cameras if n not in known}
+    cell = scan_views.VIEWPOINT_CELL * float(np.ptp(cloud.xyz, axis=0).max())
+    scanner = [(scan_views.looking_along(p, d), "scanner") for p, d in scan_views.scanner_viewpoints(cloud.sensor, cloud.xyz, cell)]
+    log.info(f"no model to start from: {len(known)} photos posed against {len(scanner)} views of the scan from where "
+             "the scanner stood")
+    posed, tried = pose_from_views(ctx, scan, known, scanner, options)
+    anchors = [(np.asarray(p.cam_from_lidar), n) for n, p in sorted(posed.items()) if p.status == "confirmed"]
+    retry = {n: known[n] for n, p in posed.items() if p.status != "confirmed"}
+    if retry and anchors:
+        log.info(f"{len(retry)} photos not confirmed: posed again from the views of the {len(anchors)} confirmed")
+        again, tried_again = pose_from_views(ctx, scan, retry, anchors, options)
+        for name, pose in again.items():
+            tried[name] = [tried[name], tried_again[name]]
+            if pose.status == "confirmed" or posed[name].status == "no evidence":
+                posed[name] = pose
+    images.update(posed)
+    ordered = [images[n] for n in sorted(images)]
+    summary = image_poses.summary(ordered)
+    verdict = {"status": "strong" if images_carry(summary, options) else "weak",
+               "photos_checked": len(ordered), "photos_confirmed": summary["confirmed"],
+               "median_error_px": summary["held_out_error_px_median"],
+               "reasons": [] if images_carry(summary, options) else [
+                   f"{summary['confirmed']} of {len(ordered)} photos confirmed against the scan on their own (need "
+                   f"{max(options['min_photos'], int(np.ceil(options['min_share'] * len(ordered))))})"]}
+    report = {"method": "photos against the scan (no SfM model)", "georegistered": False, "sfm_failed": models["failed"],
+              "scale": 1.0, "images": summary, "verdict": verdict, "views": {"scanner": len(scanner)}, "tried": tried}
+    out = ctx.output("registration", directory=True)
+    np.savetxt(out / "lidar_from_model.txt", np.eye(4), fmt="%.12g")
+    write_image_poses(out, ordered, np.eye(4), {n: c.to_dict() for n, c in known.items()})
+    write_image_overlays(out / "overlays", ctx.workspace.root, ordered, scan, known, {})
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=json_default))
+    log.info(f"{summary['confirmed']} of {len(ordered)} photos posed against the scan on their own and confirmed"
+             + (f", held-out correspondences {summary['held_out_error_px_median']:.2f} px median" if summary["confirmed"] else ""))
+    unconfirmed = sorted({**summary["unconfirmed"], **summary["without_evidence"]})
+    if unconfirmed:
+        log.warning(f"{len(unconfirmed)} photos not confirmed against the scan get no ground truth: "
+                    f"{', '.join(unconfirmed[:5])}{' and more' if len(unconfirmed) > 5 else ''} (registration/image_poses.json says why)")
+    if verdict["status"] != "strong" and not section["accept_weak"]:
+        rejected = ctx.workspace.root / REJECTED
+        remove_path(rejected)
+        shutil.copytree(out, rejected)
+        raise UserError(f"register_lidar: {verdict['reasons'][0]}, the SfM having made no model. See "
+                        f"{rejected}/overlays and image_poses.json; add photos, give camera.yaml, or "
+                        "register_lidar.accept_weak: true to keep the photos confirmed")
+    remove_path(ctx.workspace.root / REJECTED)
+    ctx.report.update({"method": report["method"], "scale": 1.0, "verdict": verdict["status"],
+                       "photos_confirmed": summary["confirmed"], "median_error_px": summary["held_out_error_px_median"],
+                       "residual_median_m": None})
+
+
+def pose_from_views(ctx: Context, scan: tuple, cameras: dict, poses: list, options: dict) -> tuple[dict, dict]:
+    """({name: ImagePose}, {name: what was tried}) of the photos posed from candidate views at
+    `poses` ([(cam_from_lidar, source)]), the views rendered once per camera."""
+    posed, tried = {}, {}
+    for camera in sorted(set(cameras.values()), key=str):
+        names = sorted(n for n, c in cameras.items() if c == camera)
+        views = scan_views.render_views(scan, camera, poses, ctx.progress)
+        units = [(ctx.workspace.root / name, name, camera, options) for name in names]
+        setup = Setup(scan_views.views_state, (scan, views))
+        results = ctx.executor.map(scan_views.pose_photo_unit, units, setup, ctx.section["image_workers"], ordered=True)
+        for name, (pose, attempt) in zip(names, ctx.progress(results, "photos posed from the views", total=len(units),
+                                                             unit="photo")):
+            posed[name], tried[name] = pose, attempt
+    return posed, tried
+
+
 def image_options(section: dict) -> dict:
     return {"pnp_max_error_px": section["pnp_max_error_px"], "min_inliers": section["verify_min_inliers"],
             "max_error_px": section["verify_max_error_px"], "min_photos": section["verify_min_photos"],
@@ -270,6 +360,6 @@ STEP = Step(
     run=run,
     config_keys=("register_lidar", "lidar"),
     config_files=("register_lidar.manual_matrix",),
-    reads=("georegistered", "lidar"),
+    reads=("georegistered", "lidar", "sfm"),
     writes=("registration",),
 )

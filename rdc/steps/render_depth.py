@@ -41,7 +41,6 @@ from rdc.executor import Setup
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.dense_depth import local_spacing, nearest_point_per_pixel, normals_and_noise, supported_surface
 from rdc.geometry.frustum import PointBlocks, points_in_view, unoccluded
-from rdc.io.colmap import photo_groups
 from rdc.io.scan_poses import ScanPoses
 from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
 from rdc.step import Context, Step, unit_key
@@ -203,9 +202,8 @@ def sequences(ctx: Context, scan_poses: ScanPoses):
         reconstruction = pycolmap.Reconstruction(str(model_dir))
         yield model_dir.parent.name, _frames(reconstruction, scan_poses.of_model(reconstruction, video=True), None)
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
-    poses = scan_poses.of_model(model, video=False)
-    for group in photo_groups(model):
-        yield group, _frames(model, poses, f"pictures/{group}/")
+    for group, frames in scan_poses.photo_groups(model).items():
+        yield group, sorted((Path(name).stem, camera, pose) for name, camera, pose in frames)
 
 
 def _frames(reconstruction, poses: dict, prefix: str | None):

@@ -16,6 +16,7 @@ import pycolmap
 from scipy.spatial import cKDTree
 
 from rdc.errors import UserError
+from rdc.geometry.camera import CameraModel
 from rdc.io.cameras import intrinsics_fixed
 from rdc.io.colmap import (CPU, CameraGroup, choose_peak_threshold, extract_registered, extraction_options,
                            match_pairs, register_in_order, verification_options, write_model)
@@ -196,9 +197,12 @@ def run(ctx: Context) -> None:
         else:
             relaxed = False
     if not sizes or sizes[0][1] < min(section["min_model_size"], max(3, len(frames) // 2)):
-        raise UserError(f"the reconstruction failed ({sizes[0][1] if sizes else 0} images registered of "
-                        f"{len(frames)}): the frames may not overlap; try more photos, matcher exhaustive, "
-                        "or a larger sample_frames.total_frames")
+        failure = (f"the reconstruction failed ({sizes[0][1] if sizes else 0} images registered of "
+                   f"{len(frames)})")
+        if ctx.config["lidar"] == "none" or not section["pose_against_scan"]:
+            raise UserError(f"{failure}: the frames may not overlap; try more photos, matcher exhaustive, "
+                            "or a larger sample_frames.total_frames")
+        return write_without_model(ctx, out, database, frames, groups, failure, matcher, thresholds)
     best = models[sizes[0][0]]
     registered = best.num_reg_images()
     if registered < 0.5 * len(frames):
@@ -214,10 +218,42 @@ def run(ctx: Context) -> None:
               "models": [s for _, s in sizes], "points3D": best.num_points3D(),
               "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
               "not_registered": sorted(set(frames.image) - {best.image(i).name for i in best.reg_image_ids()})}
+    report["not_registered_cameras"] = unregistered_cameras(database, report["not_registered"], groups)
     (out / "models.json").write_text(json.dumps(report, indent=2))
     ctx.report.update({k: v for k, v in report.items() if k != "not_registered"})
     log.info(f"sfm: {registered}/{len(frames)} images, {best.num_points3D()} points, "
              f"{report['mean_reprojection_error_px']:.2f} px")
+
+
+def unregistered_cameras(database: Path, names: list[str], groups: dict[str, CameraGroup]) -> dict:
+    """{image name: camera (CameraModel.to_dict) and whether its intrinsics are known} of the images
+    the model left out: what register_lidar needs to pose them against the scan on their own."""
+    known = {name: bool(group.camera["known"]) for group in groups.values() for name in group.names}
+    db = pycolmap.Database.open(str(database))
+    try:
+        out = {}
+        for name in names:
+            camera = CameraModel.from_pycolmap(db.read_camera(db.read_image_with_name(name).camera_id))
+            out[name] = {**camera.to_dict(), "known": known.get(name, False)}
+        return out
+    finally:
+        db.close()
+
+
+def write_without_model(ctx: Context, out: Path, database: Path, frames: pd.DataFrame, groups: dict,
+                        failure: str, matcher: str, thresholds: dict) -> None:
+    """An empty model and every image left out, with its camera: register_lidar then poses the
+    photos against the scan on their own (sfm.pose_against_scan), where the scan carries colour."""
+    write_model(pycolmap.Reconstruction(), out / "model")
+    remove_path(out / "models")
+    names = sorted(frames.image)
+    report = {"images": len(frames), "registered": 0, "matcher": matcher, "failed": failure,
+              "sift_peak_threshold": thresholds, "models": [], "points3D": 0, "not_registered": names,
+              "not_registered_cameras": unregistered_cameras(database, names, groups)}
+    (out / "models.json").write_text(json.dumps(report, indent=2))
+    ctx.report.update({k: v for k, v in report.items() if k not in ("not_registered", "not_registered_cameras")})
+    log.warning(f"{failure}: register_lidar will pose the photos against the scan on their own "
+                "(sfm.pose_against_scan); the videos need a model and get no ground truth")
 
 
 def _camera_id_of(database: Path, image_name: str) -> int:
@@ -232,7 +268,7 @@ STEP = Step(
     name="sfm",
     doc="structure from motion of the sampled frames (SIFT, matching, incremental or global mapping)",
     run=run,
-    config_keys=("sfm",),
+    config_keys=("sfm", "lidar"),
     inputs=("Masks",),
     reads=("sampling", "pictures", "videos"),
     partial_reads=(("videos", sampled_videos_digest),),
