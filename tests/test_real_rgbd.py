@@ -122,14 +122,18 @@ def test_every_photo_is_posed_against_the_scan_and_confirmed(icl_run, capsys):
     ws = root / "workspace"
     centroid = np.array(json.loads((ws / "lidar" / "summary.json").read_text())["centroid"])
     images = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
-    assert len(images) >= 4 and all(entry["status"] == "confirmed" for entry in images.values()), images
+    assert len(images) == 5 and all(entry["status"] == "confirmed" for entry in images.values()), images
+    # the photos the SfM left out of its model (frame 3, measured) are posed from views of the scan
+    left_out = json.loads((ws / "sfm" / "models.json").read_text())["not_registered"]
+    assert all(images[name]["pose_from"] == "views of the scan" and "camera" in images[name] for name in left_out)
+    assert sorted(p.stem for p in (root / "output" / "room").glob("*.npy")) == ["1", "2", "3", "4", "5"]
     for name, entry in sorted(images.items()):
         center_mm, angle = _off_reference(np.asarray(entry["cam_from_lidar"]), _reference_pose(truth, name, centroid))
         with capsys.disabled():
             print(f"\nicl-nuim {name} posed against the scan ({entry['pose_from']}'s pose): {center_mm:.1f} mm, "
                   f"{angle:.3f} deg from its depth's registration; held-out correspondences "
                   f"{entry['held_out_agree']:.0%} within 3 px ({entry['start_agree']:.0%} at the similarity's)")
-        assert center_mm < 10 and angle < 0.3  # measured 4.4-7.4 mm, 0.06-0.21 deg
+        assert center_mm < 12 and angle < 0.3  # measured 4.4-7.8 mm, 0.06-0.22 deg; frame 3 (no SfM pose) 9.4 mm, 0.18
     dataset = yaml.safe_load((root / "output" / "dataset.yaml").read_text())
     assert dataset["registration"]["images"]["confirmed"] == len(images)
     assert dataset["registration"]["images"]["unconfirmed_without_ground_truth"] == []

@@ -10,6 +10,7 @@ agreement with the similarity fitted on the *other* photos is the verdict's evid
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import cv2
@@ -103,16 +104,20 @@ def match_near(xy_a: np.ndarray, descriptors_a: np.ndarray, xy_b: np.ndarray, de
     if not len(xy_a) or not len(xy_b):
         return np.zeros((0, 2), int)
     candidates = cKDTree(xy_b).query_ball_point(xy_a, window_px)
-    pairs = []
-    for i, near in enumerate(candidates):
-        if not near:
-            continue
-        distances = np.linalg.norm(descriptors_b[near] - descriptors_a[i], axis=1)
-        order = np.argsort(distances)[:2]
-        best = distances[order[0]]
-        if best < max_distance and (len(order) == 1 or best < ratio * distances[order[1]]):
-            pairs.append((i, near[order[0]]))
-    pairs = np.array(pairs, int).reshape(-1, 2)
+    counts = np.fromiter(map(len, candidates), int, len(candidates))
+    if not counts.sum():
+        return np.zeros((0, 2), int)
+    rows = np.repeat(np.arange(len(xy_a)), counts)
+    columns = np.fromiter(itertools.chain.from_iterable(candidates), int, int(counts.sum()))
+    distances = np.linalg.norm(descriptors_b[columns] - descriptors_a[rows], axis=1)
+    order = np.lexsort((distances, rows))  # each photo feature's candidates, nearest descriptor first
+    rows, columns, distances = rows[order], columns[order], distances[order]
+    first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    best = distances[first]
+    alone = counts[rows[first]] == 1
+    second = np.where(alone, np.inf, distances[np.minimum(first + 1, len(distances) - 1)])
+    keep = (best < max_distance) & (alone | (best < ratio * second))
+    pairs = np.stack([rows[first][keep], columns[first][keep]], axis=1).reshape(-1, 2)
     # one photo feature per render feature: the closest in descriptor space
     if len(pairs):
         cost = np.linalg.norm(descriptors_a[pairs[:, 0]] - descriptors_b[pairs[:, 1]], axis=1)

@@ -434,6 +434,10 @@ def run(ctx: Context) -> None:
         video = table.sequence.iloc[0]
         if table.no_groundtruth.astype(bool).all():
             continue
+        if not reconstruction.num_reg_images():
+            log.warning(f"{video}: the SfM made no model to localize it against: its frames get no ground truth")
+            report[video] = {"frames": len(table), "localized": 0, "failed": len(table), "no_model": True}
+            continue
         key = unit_key(digest(metadata_path), model_run, section_key, UNIT_VERSION)
         if ctx.reuse("localized", video, key):  # localized against this same model before
             report[video] = {**json.loads((out / video / "report.json").read_text()), "reused": True}

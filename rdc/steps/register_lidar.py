@@ -119,6 +119,11 @@ def run(ctx: Context) -> None:
         if verdict["status"] != "strong" and report["images"]["carry_a_weak_similarity"]:
             transform = refit_to_images(reconstruction, images, transform)
             report["similarity_refitted_to_the_images"] = True
+        left_out = left_out_cameras(reconstruction, models)
+        if left_out:
+            images += pose_left_out(ctx, scan, cloud.sensor, images, left_out, options)
+            report["images"] = {**image_poses.summary(images), "left_out_by_the_sfm": sorted(left_out),
+                                "carry_a_weak_similarity": report["images"]["carry_a_weak_similarity"]}
     quality = quality_report(source_xyz, cloud.xyz, transform, section, spacing)
     holes = uncovered_areas(quality["aligned"], quality["distances"], section["coverage_distance_m"],
                             section["coverage_cell_m"])
@@ -127,9 +132,9 @@ def run(ctx: Context) -> None:
     out = ctx.output("registration", directory=True)
     write_outputs(ctx, out, transform, report, quality, source_xyz, source_rgb, photos, scan)
     if images is not None:
-        write_image_poses(out, images, transform)
-        write_image_overlays(out / "overlays", ctx.workspace.root, images, scan,
-                             *model_cameras_and_poses(reconstruction, Sim3.from_matrix(transform)))
+        write_image_poses(out, images, transform, {n: c.to_dict() for n, c in left_out.items()})
+        cameras, starts = model_cameras_and_poses(reconstruction, Sim3.from_matrix(transform))
+        write_image_overlays(out / "overlays", ctx.workspace.root, images, scan, {**cameras, **left_out}, starts)
     if verdict["status"] != "strong":
         message = weak_message(verdict, ctx.read("registration").parent / REJECTED)
         carried = images is not None and report["images"]["carry_a_weak_similarity"]
@@ -330,6 +335,43 @@ def run_without_model(ctx: Context, models: dict) -> None:
     ctx.report.update({"method": report["method"], "scale": 1.0, "verdict": verdict["status"],
                        "photos_confirmed": summary["confirmed"], "median_error_px": summary["held_out_error_px_median"],
                        "residual_median_m": None})
+
+
+def left_out_cameras(reconstruction: pycolmap.Reconstruction, models: dict) -> dict[str, CameraModel]:
+    """{name: camera} of the photos the SfM left out of its model that can be posed on their own:
+    their group's camera as the model refined it where another of its photos is registered, else
+    their known intrinsics (a camera known only from EXIF is left out)."""
+    refined = {}
+    for image_id in reconstruction.reg_image_ids():
+        image = reconstruction.image(image_id)
+        refined.setdefault(str(Path(image.name).parent), CameraModel.from_pycolmap(image.camera))
+    out = {}
+    for name, camera in models.get("not_registered_cameras", {}).items():
+        group = str(Path(name).parent)
+        if name.startswith("pictures/") and (group in refined or camera["known"]):
+            out[name] = refined.get(group) or CameraModel.from_dict(camera)
+    return out
+
+
+MAX_ANCHOR_VIEWS = 12  # views at confirmed images' poses that a left-out photo is matched against
+
+
+def pose_left_out(ctx: Context, scan: tuple, sensor: np.ndarray | None, images: list, cameras: dict,
+                  options: dict) -> list[image_poses.ImagePose]:
+    """The photos the SfM left out, posed against the scan on their own from views where the
+    confirmed images stand (spread over them) and where the scanner stood."""
+    confirmed = [(np.asarray(p.cam_from_lidar), p.name) for p in images if p.status == "confirmed"]
+    views = [confirmed[i] for i in np.unique(np.linspace(0, len(confirmed) - 1, min(MAX_ANCHOR_VIEWS, len(confirmed)))
+                                             .astype(int))] if confirmed else []
+    if sensor is not None and np.isfinite(sensor).all(axis=1).any():
+        cell = scan_views.VIEWPOINT_CELL * float(np.ptp(scan[0], axis=0).max())
+        views += [(scan_views.looking_along(p, d), "scanner") for p, d in scan_views.scanner_viewpoints(sensor, scan[0], cell)]
+    if not views:
+        return [image_poses.not_posed(n, "left out by the SfM, and no view of the scan to pose it from", 0, "no evidence")
+                for n in sorted(cameras)]
+    log.info(f"{len(cameras)} photos left out by the SfM: posed against {len(views)} views of the scan")
+    posed, _ = pose_from_views(ctx, scan, cameras, views, options)
+    return [posed[n] for n in sorted(posed)]
 
 
 def pose_from_views(ctx: Context, scan: tuple, cameras: dict, poses: list, options: dict) -> tuple[dict, dict]:
