@@ -3,6 +3,8 @@ pipeline on the five colour images with their known intrinsics and no GPS, and t
 the two frames left out checked against their own sensor depth (which needs no pose at all)."""
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -225,3 +227,26 @@ def test_a_wrong_manual_registration_stops_the_run(icl_run, tmp_path):
         assert np.array_equal(np.loadtxt(ws / "registration" / "lidar_from_model.txt"), good), label
         rejected = json.loads((ws / "registration.rejected" / "report.json").read_text())
         assert rejected["verdict"]["status"] == "weak" and rejected["method"] == "manual (as given)"
+
+
+def test_a_failed_global_search_falls_back_on_photos_posed_from_where_the_scanner_stood(icl_run, tmp_path):
+    """The global search made to fail (the only scale it tries is 50 times off: no photo matches any
+    hypothesis): the check photos posed against the scan from the scanner's views give the start,
+    and the refined registration lands where the search's did (measured: 0.5 mm at the cameras)."""
+    root, _, _ = icl_run
+    copy = tmp_path / "scene"
+    shutil.copytree(root, copy, copy_function=os.link, ignore=shutil.ignore_patterns("logs", ".resume"))
+    config = yaml.safe_load((copy / "scene.yaml").read_text())
+    config.setdefault("register_lidar", {})["global_scale_factors"] = [50.0]
+    (copy / "scene.yaml").write_text(yaml.safe_dump(config))
+    result = subprocess.run([sys.executable, "-m", "rdc.cli", "run", "--config", str(copy / "scene.yaml"),
+                             "--only", "register_lidar"], capture_output=True, text=True, cwd=copy)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads((copy / "workspace" / "registration" / "report.json").read_text())
+    assert report["method"] == "photos against the scan + refinement" and report["verdict"]["status"] == "strong"
+    assert "no photo matches the scan" in report["global_search_failed"]
+    model = pycolmap.Reconstruction(str(root / "workspace" / "georegistered" / "model"))
+    centres = np.array([model.image(i).projection_center() for i in model.reg_image_ids()])
+    searched, fallen_back = (Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
+                             for ws in (root / "workspace", copy / "workspace"))
+    assert np.linalg.norm(searched.apply(centres) - fallen_back.apply(centres), axis=1).max() < 0.003

@@ -91,10 +91,15 @@ def run(ctx: Context) -> None:
             try:
                 init, report["global_search"] = global_registration(
                     source_xyz, camera_ups(reconstruction, source_xyz), target, section, spacing, photos, scan, options)
+                report["method"] = "global + refinement"
             except SearchFailed as failure:
-                raise UserError(f"{failure}; what was tried is in {write_failed_search(ctx, failure.tried)}: give "
-                                "register_lidar.manual_matrix (a 4x4 text file or a MeshLab .mlp)") from None
-            report["method"] = "global + refinement"
+                init = similarity_from_scanner_views(ctx, photos, scan, cloud.sensor, options)
+                if init is None:
+                    raise UserError(f"{failure}, nor do the photos posed from where the scanner stood; what was tried "
+                                    f"is in {write_failed_search(ctx, failure.tried)}: give register_lidar.manual_matrix "
+                                    "(a 4x4 text file or a MeshLab .mlp)") from None
+                report["method"] = "photos against the scan + refinement"
+                report["global_search_failed"] = str(failure)
         results = refine(source_xyz, target, init, section, spacing, photos, scan, options, report)
         for method, transform in list(results.items()):
             scale = Sim3.from_matrix(transform).scale
@@ -288,8 +293,7 @@ def run_without_model(ctx: Context, models: dict) -> None:
     known = {n: CameraModel.from_dict(c) for n, c in cameras.items() if c["known"]}
     images = {n: image_poses.not_posed(n, "its intrinsics are unknown: give its group a camera.yaml", 0, "no evidence")
               for n in cameras if n not in known}
-    cell = scan_views.VIEWPOINT_CELL * float(np.ptp(cloud.xyz, axis=0).max())
-    scanner = [(scan_views.looking_along(p, d), "scanner") for p, d in scan_views.scanner_viewpoints(cloud.sensor, cloud.xyz, cell)]
+    scanner = scanner_views(scan, cloud.sensor)
     log.info(f"no model to start from: {len(known)} photos posed against {len(scanner)} views of the scan from where "
              "the scanner stood")
     posed, tried = pose_from_views(ctx, scan, known, scanner, options)
@@ -337,6 +341,34 @@ def run_without_model(ctx: Context, models: dict) -> None:
                        "residual_median_m": None})
 
 
+def scanner_views(scan: tuple, sensor: np.ndarray | None) -> list[tuple[np.ndarray, str]]:
+    """[(cam_from_lidar, "scanner")]: candidate views where the scanner stood, along its lines of sight."""
+    if sensor is None or not np.isfinite(sensor).all(axis=1).any():
+        return []
+    cell = scan_views.VIEWPOINT_CELL * float(np.ptp(scan[0], axis=0).max())
+    return [(scan_views.looking_along(p, d), "scanner") for p, d in scan_views.scanner_viewpoints(sensor, scan[0], cell)]
+
+
+def similarity_from_scanner_views(ctx: Context, photos: dict, scan: tuple | None, sensor: np.ndarray | None,
+                                  options: dict) -> np.ndarray | None:
+    """lidar_from_model from the check photos posed against the scan on their own from where the
+    scanner stood, which owes nothing to the SfM cloud's geometry: what a failed global search
+    falls back on (None: too few photos confirmed)."""
+    views = scanner_views(scan, sensor) if scan is not None else []
+    if not views or not photos:
+        return None
+    log.warning(f"the global search found no registration: posing {len(photos)} photos against {len(views)} views of "
+                "the scan from where the scanner stood")
+    posed, _ = pose_from_views(ctx, scan, {name: photo.camera for name, photo in photos.items()}, views, options)
+    confirmed = sorted(name for name, pose in posed.items() if pose.status == "confirmed")
+    log.info(f"{len(confirmed)} of {len(photos)} photos confirmed against the scan from those views")
+    if len(confirmed) < max(3, options["min_photos"]):
+        return None
+    sim = its.similarity_between_poses([photos[n].cam_from_model for n in confirmed],
+                                       [np.asarray(posed[n].cam_from_lidar) for n in confirmed])
+    return None if sim is None else sim.matrix()
+
+
 def left_out_cameras(reconstruction: pycolmap.Reconstruction, models: dict) -> dict[str, CameraModel]:
     """{name: camera} of the photos the SfM left out of its model that can be posed on their own:
     their group's camera as the model refined it where another of its photos is registered, else
@@ -363,9 +395,7 @@ def pose_left_out(ctx: Context, scan: tuple, sensor: np.ndarray | None, images: 
     confirmed = [(np.asarray(p.cam_from_lidar), p.name) for p in images if p.status == "confirmed"]
     views = [confirmed[i] for i in np.unique(np.linspace(0, len(confirmed) - 1, min(MAX_ANCHOR_VIEWS, len(confirmed)))
                                              .astype(int))] if confirmed else []
-    if sensor is not None and np.isfinite(sensor).all(axis=1).any():
-        cell = scan_views.VIEWPOINT_CELL * float(np.ptp(scan[0], axis=0).max())
-        views += [(scan_views.looking_along(p, d), "scanner") for p, d in scan_views.scanner_viewpoints(sensor, scan[0], cell)]
+    views += scanner_views(scan, sensor)
     if not views:
         return [image_poses.not_posed(n, "left out by the SfM, and no view of the scan to pose it from", 0, "no evidence")
                 for n in sorted(cameras)]
