@@ -232,7 +232,7 @@ def test_a_wrong_manual_registration_stops_the_run(icl_run, tmp_path):
 def test_a_failed_global_search_falls_back_on_photos_posed_from_where_the_scanner_stood(icl_run, tmp_path):
     """The global search made to fail (the only scale it tries is 50 times off: no photo matches any
     hypothesis): the check photos posed against the scan from the scanner's views give the start,
-    and the refined registration lands where the search's did (measured: 0.5 mm at the cameras)."""
+    and the refined registration lands where the search's did (measured: 0.6-0.8 mm at the cameras)."""
     root, _, _ = icl_run
     copy = tmp_path / "scene"
     shutil.copytree(root, copy, copy_function=os.link, ignore=shutil.ignore_patterns("logs", ".resume"))
