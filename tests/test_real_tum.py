@@ -115,7 +115,8 @@ def _rerun(root: Path, tmp_path: Path, changes: dict, scan_ply: Path | None = No
 
 def test_a_failed_sfm_stops_with_one_line_where_it_cannot_go_on(tum_run, tmp_path):
     """sfm.pose_against_scan: false stops at the SfM as before; a scan without colour has nothing to
-    pose the photos against. Nothing of the previous run is replaced."""
+    pose the photos against, one without its scanner's positions no view to pose them from. Nothing
+    of the previous run is replaced."""
     from rdc.io.pointcloud import read_point_cloud, write_ply
 
     root, _ = tum_run
@@ -129,4 +130,9 @@ def test_a_failed_sfm_stops_with_one_line_where_it_cannot_go_on(tum_run, tmp_pat
     copy, result = _rerun(root, tmp_path, {}, tmp_path / "grey.ply")
     assert_one_line_error(result, "neither colour nor intensity")
     before = (root / "workspace" / "registration" / "image_poses.json").read_bytes()
+    assert (copy / "workspace" / "registration" / "image_poses.json").read_bytes() == before
+    shutil.rmtree(copy)
+    write_ply(tmp_path / "nowhere.ply", cloud.xyz, cloud.rgb)
+    copy, result = _rerun(root, tmp_path, {}, tmp_path / "nowhere.ply")
+    assert_one_line_error(result, "does not say where the scanner stood")
     assert (copy / "workspace" / "registration" / "image_poses.json").read_bytes() == before
