@@ -76,10 +76,10 @@ def test_the_poses_against_the_motion_capture(tum_run, capsys):
         centres.append(1000 * np.linalg.norm(camera_center(moved) - camera_center(reference[frame])))
         angles.append(rotation_angle_deg(moved[:, :3], reference[frame][:, :3]))
         raw_mm = 1000 * np.linalg.norm(camera_center(posed[frame]) - camera_center(reference[frame]))
+        raw_deg = rotation_angle_deg(posed[frame][:, :3], reference[frame][:, :3])
         with capsys.disabled():
             print(f"\ntum frame {frame}: {centres[-1]:.1f} mm, {angles[-1]:.3f} deg from the motion capture after one "
-                  f"similarity ({raw_mm:.1f} mm, {rotation_angle_deg(posed[frame][:, :3], reference[frame][:, :3]):.3f} "
-                  "deg before)")
+                  f"similarity ({raw_mm:.1f} mm, {raw_deg:.3f} deg before)")
     # measured: 1.4-14.1 mm (median 6.1), 0.06-0.84 deg (median 0.23); the issue asks 1 cm / 0.3 deg each
     assert np.median(centres) < 10 and np.median(angles) < 0.4
     assert max(centres) < 25 and max(angles) < 1.2
@@ -115,8 +115,9 @@ def _rerun(root: Path, tmp_path: Path, changes: dict, scan_ply: Path | None = No
 
 def test_a_failed_sfm_stops_with_one_line_where_it_cannot_go_on(tum_run, tmp_path):
     """sfm.pose_against_scan: false stops at the SfM as before; a scan without colour has nothing to
-    pose the photos against, one without its scanner's positions no view to pose them from. Nothing
-    of the previous run is replaced."""
+    pose the photos against, one without its scanner's positions no view to pose them from; too few
+    photos confirmed (here: fewer than asked) is a weak registration. Nothing of the previous run is
+    replaced."""
     from rdc.io.pointcloud import read_point_cloud, write_ply
 
     root, _ = tum_run
@@ -136,3 +137,8 @@ def test_a_failed_sfm_stops_with_one_line_where_it_cannot_go_on(tum_run, tmp_pat
     copy, result = _rerun(root, tmp_path, {}, tmp_path / "nowhere.ply")
     assert_one_line_error(result, "does not say where the scanner stood")
     assert (copy / "workspace" / "registration" / "image_poses.json").read_bytes() == before
+    shutil.rmtree(copy)
+    copy, result = _rerun(root, tmp_path, {"register_lidar": {"verify_min_photos": 12}})  # more than there are
+    assert_one_line_error(result, "9 of 9 photos confirmed against the scan on their own (need 12)", "accept_weak")
+    assert (copy / "workspace" / "registration" / "image_poses.json").read_bytes() == before
+    assert (copy / "workspace" / "registration.rejected" / "image_poses.json").is_file()

@@ -93,7 +93,8 @@ def correspondences(photo: its.Photo, scan: tuple, cam_from_lidar: np.ndarray, w
 def lift_window_px(view: ScanView, camera, spacing_m: float) -> int:
     """The half window of scan points a feature is lifted from: about a point spacing, 2-5 px."""
     focal = float(camera.calibration_matrix()[0, 0])
-    depth = max(float(np.median(view.depth_m[np.isfinite(view.depth_m)])), 1e-6) if np.isfinite(view.depth_m).any() else 1.0
+    seen = np.isfinite(view.depth_m)
+    depth = max(float(np.median(view.depth_m[seen])), 1e-6) if seen.any() else 1.0
     return int(np.clip(np.ceil(0.5 * focal * spacing_m / depth), 1, 4)) + 1
 
 

@@ -51,7 +51,8 @@ def scanner_viewpoints(sensor: np.ndarray, xyz: np.ndarray, cell_m: float, max_p
     _, cell, counts = np.unique(np.floor(sensor / cell_m).astype(np.int64), axis=0, return_inverse=True,
                                 return_counts=True)
     cell = cell.ravel()
-    positions = np.stack([np.bincount(cell, sensor[:, k], len(counts)) for k in range(3)], axis=1) / counts[:, None]
+    sums = np.stack([np.bincount(cell, sensor[:, k], len(counts)) for k in range(3)], axis=1)
+    positions = sums / counts[:, None]
     keep = _farthest_points(positions, counts, max_positions)
     out = []
     for index in keep:
@@ -59,6 +60,15 @@ def scanner_viewpoints(sensor: np.ndarray, xyz: np.ndarray, cell_m: float, max_p
         rays = rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-9)
         out.extend((positions[index], direction) for direction in _directions(rays))
     return out
+
+
+def scanner_views(xyz: np.ndarray, sensor: np.ndarray | None) -> list[tuple[np.ndarray, str]]:
+    """[(cam_from_lidar, "scanner")]: the candidate views where the scanner stood, along its lines
+    of sight (none where the scan does not say where that was)."""
+    if sensor is None or not np.isfinite(sensor).all(axis=1).any():
+        return []
+    cell = VIEWPOINT_CELL * float(np.ptp(xyz, axis=0).max())
+    return [(looking_along(p, d), "scanner") for p, d in scanner_viewpoints(sensor, xyz, cell)]
 
 
 def _farthest_points(positions: np.ndarray, weights: np.ndarray, count: int) -> list[int]:
@@ -121,9 +131,8 @@ def pose_from_views(photo: its.Photo, views: list[CandidateView], max_error_px: 
     matched.sort(key=lambda m: (-m[0], m[1]))
     tried, best, best_inliers = [], None, 0
     for count, index, pairs in matched[:TRIED_VIEWS]:
-        pose, inliers = its.pose_from_correspondences(photo.keypoints[pairs[:, 0]], views[index].points3D[pairs[:, 1]],
-                                                      photo.camera, max_error_px, min_inliers) \
-            if count else (None, None)
+        pose, inliers = (None, None) if not count else its.pose_from_correspondences(
+            photo.keypoints[pairs[:, 0]], views[index].points3D[pairs[:, 1]], photo.camera, max_error_px, min_inliers)
         found = 0 if inliers is None else int(inliers.sum())
         tried.append({"view": index, "from": views[index].source, "matches": count, "inliers": found})
         if pose is not None and found > best_inliers:
@@ -131,8 +140,8 @@ def pose_from_views(photo: its.Photo, views: list[CandidateView], max_error_px: 
     return best, {"views": len(views), "tried": tried}
 
 
-SEARCH_ERROR_PX = 8.0
-FROM_VIEWS = "views of the scan"  # ImagePose.pose_from of a photo no model placed  # the first PnP's threshold: a render differs from its photo by a few pixels
+SEARCH_ERROR_PX = 8.0  # the first PnP's threshold: a render differs from its photo by a few pixels
+FROM_VIEWS = "views of the scan"  # ImagePose.pose_from of a photo no model placed
 
 
 def render_views(scan: tuple, camera: CameraModel, poses: list[tuple[np.ndarray, str]],
@@ -160,8 +169,9 @@ def pose_photo_unit(state: tuple, unit: tuple) -> tuple[image_poses.ImagePose, d
     start, tried = pose_from_views(photo, views, SEARCH_ERROR_PX, options["min_inliers"])
     if start is None:
         best = max((t["matches"] for t in tried["tried"]), default=0)
-        return image_poses.not_posed(name, f"no candidate view of the scan gives a pose with {options['min_inliers']} "
-                                     f"inliers (best: {best} matches with a view)", best, status="no evidence"), tried
+        reason = (f"no candidate view of the scan gives a pose with {options['min_inliers']} inliers (best: {best} "
+                  "matches with a view)")
+        return image_poses.not_posed(name, reason, best, status="no evidence"), tried
     posed = image_poses.pose_image(photo, scan, start, options, start_is_fitted=True)
     posed.pose_from = FROM_VIEWS
     return posed, tried

@@ -189,3 +189,19 @@ def write_image_overlays(folder: Path, root: Path, images: list, scan: tuple, ca
         label = "confirmed" if posed.status == "confirmed" else "not_confirmed"
         cv2.imwrite(str(folder / f"image_{rank}_{label}_{Path(posed.name).stem}.jpg"),
                     np.hstack([gray, view.image, blend])[:, :, ::-1])
+
+
+def left_out_cameras(reconstruction: pycolmap.Reconstruction, models: dict) -> dict[str, CameraModel]:
+    """{name: camera} of the photos the SfM left out of its model (sfm/models.json) that can be
+    posed on their own: their group's camera as the model refined it where another of its photos is
+    registered, else their known intrinsics (a camera known only from EXIF is left out)."""
+    refined = {}
+    for image_id in reconstruction.reg_image_ids():
+        image = reconstruction.image(image_id)
+        refined.setdefault(str(Path(image.name).parent), CameraModel.from_pycolmap(image.camera))
+    out = {}
+    for name, camera in models.get("not_registered_cameras", {}).items():
+        group = str(Path(name).parent)
+        if name.startswith("pictures/") and (group in refined or camera["known"]):
+            out[name] = refined.get(group) or CameraModel.from_dict(camera)
+    return out

@@ -254,7 +254,8 @@ def mesh_input(ctx: Context, section, resolution):
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ctx.read("registration") / "lidar_from_model.txt"))
     reconstruction = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     model_xyz, model_offsets, model_ids, centers = reconstruction_visibility(reconstruction, lidar_from_model)
-    beyond = views_beyond_model(ScanPoses(ctx.read("registration")), max(list(reconstruction.images.keys()), default=0) + 1)
+    first_id = max(list(reconstruction.images.keys()), default=0) + 1
+    beyond = views_beyond_model(ScanPoses(ctx.read("registration")), first_id)
     footprint_centers, footprint_focal = camera_footprints(reconstruction, lidar_from_model)
     footprint_centers = np.vstack([footprint_centers] + [view[3][None] for view in beyond])
     footprint_focal = np.concatenate([footprint_focal] + [[np.diag(view[1].calibration_matrix())[:2].max()]

@@ -39,8 +39,9 @@ from rdc.geometry.sim3 import Sim3
 from rdc.io.meshlab import write_mlp
 from rdc.io.pointcloud import read_point_cloud, write_ply
 from rdc.io.scan_poses import IMAGE_POSES
-from rdc.io.registration_files import (json_default, load_photos, model_cameras_and_poses, model_points, plot_report,
-                                       read_manual_matrix, scan_appearance, write_image_overlays, write_overlays)
+from rdc.io.registration_files import (json_default, left_out_cameras, load_photos, model_cameras_and_poses,
+                                       model_points, plot_report, read_manual_matrix, scan_appearance,
+                                       write_image_overlays, write_overlays)
 from rdc.step import Context, Step
 from rdc.workspace import remove_path
 
@@ -95,9 +96,10 @@ def run(ctx: Context) -> None:
             except SearchFailed as failure:
                 init = similarity_from_scanner_views(ctx, photos, scan, cloud.sensor, options)
                 if init is None:
-                    raise UserError(f"{failure}, nor do the photos posed from where the scanner stood; what was tried "
-                                    f"is in {write_failed_search(ctx, failure.tried)}: give register_lidar.manual_matrix "
-                                    "(a 4x4 text file or a MeshLab .mlp)") from None
+                    tried = write_failed_search(ctx, failure.tried)
+                raise UserError(f"{failure}, nor do the photos posed from where the scanner stood; what was tried "
+                                f"is in {tried}: give register_lidar.manual_matrix (a 4x4 text file or a MeshLab "
+                                ".mlp)") from None
                 report["method"] = "photos against the scan + refinement"
                 report["global_search_failed"] = str(failure)
         results = refine(source_xyz, target, init, section, spacing, photos, scan, options, report)
@@ -293,7 +295,7 @@ def run_without_model(ctx: Context, models: dict) -> None:
     known = {n: CameraModel.from_dict(c) for n, c in cameras.items() if c["known"]}
     images = {n: image_poses.not_posed(n, "its intrinsics are unknown: give its group a camera.yaml", 0, "no evidence")
               for n in cameras if n not in known}
-    scanner = scanner_views(scan, cloud.sensor)
+    scanner = scan_views.scanner_views(cloud.xyz, cloud.sensor)
     log.info(f"no model to start from: {len(known)} photos posed against {len(scanner)} views of the scan from where "
              "the scanner stood")
     posed, tried = pose_from_views(ctx, scan, known, scanner, options)
@@ -315,19 +317,22 @@ def run_without_model(ctx: Context, models: dict) -> None:
                "reasons": [] if images_carry(summary, options) else [
                    f"{summary['confirmed']} of {len(ordered)} photos confirmed against the scan on their own (need "
                    f"{max(options['min_photos'], int(np.ceil(options['min_share'] * len(ordered))))})"]}
-    report = {"method": "photos against the scan (no SfM model)", "georegistered": False, "sfm_failed": models["failed"],
-              "scale": 1.0, "images": summary, "verdict": verdict, "views": {"scanner": len(scanner)}, "tried": tried}
+    report = {"method": "photos against the scan (no SfM model)", "georegistered": False,
+              "sfm_failed": models["failed"], "scale": 1.0, "images": summary, "verdict": verdict,
+              "views": {"scanner": len(scanner)}, "tried": tried}
     out = ctx.output("registration", directory=True)
     np.savetxt(out / "lidar_from_model.txt", np.eye(4), fmt="%.12g")
     write_image_poses(out, ordered, np.eye(4), {n: c.to_dict() for n, c in known.items()})
     write_image_overlays(out / "overlays", ctx.workspace.root, ordered, scan, known, {})
     (out / "report.json").write_text(json.dumps(report, indent=2, default=json_default))
     log.info(f"{summary['confirmed']} of {len(ordered)} photos posed against the scan on their own and confirmed"
-             + (f", held-out correspondences {summary['held_out_error_px_median']:.2f} px median" if summary["confirmed"] else ""))
+             + (f", held-out correspondences {summary['held_out_error_px_median']:.2f} px median"
+                if summary["confirmed"] else ""))
     unconfirmed = sorted({**summary["unconfirmed"], **summary["without_evidence"]})
     if unconfirmed:
         log.warning(f"{len(unconfirmed)} photos not confirmed against the scan get no ground truth: "
-                    f"{', '.join(unconfirmed[:5])}{' and more' if len(unconfirmed) > 5 else ''} (registration/image_poses.json says why)")
+                    f"{', '.join(unconfirmed[:5])}{' and more' if len(unconfirmed) > 5 else ''} "
+                    "(registration/image_poses.json says why)")
     if verdict["status"] != "strong" and not section["accept_weak"]:
         rejected = ctx.workspace.root / REJECTED
         remove_path(rejected)
@@ -341,20 +346,12 @@ def run_without_model(ctx: Context, models: dict) -> None:
                        "residual_median_m": None})
 
 
-def scanner_views(scan: tuple, sensor: np.ndarray | None) -> list[tuple[np.ndarray, str]]:
-    """[(cam_from_lidar, "scanner")]: candidate views where the scanner stood, along its lines of sight."""
-    if sensor is None or not np.isfinite(sensor).all(axis=1).any():
-        return []
-    cell = scan_views.VIEWPOINT_CELL * float(np.ptp(scan[0], axis=0).max())
-    return [(scan_views.looking_along(p, d), "scanner") for p, d in scan_views.scanner_viewpoints(sensor, scan[0], cell)]
-
-
 def similarity_from_scanner_views(ctx: Context, photos: dict, scan: tuple | None, sensor: np.ndarray | None,
                                   options: dict) -> np.ndarray | None:
     """lidar_from_model from the check photos posed against the scan on their own from where the
     scanner stood, which owes nothing to the SfM cloud's geometry: what a failed global search
     falls back on (None: too few photos confirmed)."""
-    views = scanner_views(scan, sensor) if scan is not None else []
+    views = scan_views.scanner_views(scan[0], sensor) if scan is not None else []
     if not views or not photos:
         return None
     log.warning(f"the global search found no registration: posing {len(photos)} photos against {len(views)} views of "
@@ -369,22 +366,6 @@ def similarity_from_scanner_views(ctx: Context, photos: dict, scan: tuple | None
     return None if sim is None else sim.matrix()
 
 
-def left_out_cameras(reconstruction: pycolmap.Reconstruction, models: dict) -> dict[str, CameraModel]:
-    """{name: camera} of the photos the SfM left out of its model that can be posed on their own:
-    their group's camera as the model refined it where another of its photos is registered, else
-    their known intrinsics (a camera known only from EXIF is left out)."""
-    refined = {}
-    for image_id in reconstruction.reg_image_ids():
-        image = reconstruction.image(image_id)
-        refined.setdefault(str(Path(image.name).parent), CameraModel.from_pycolmap(image.camera))
-    out = {}
-    for name, camera in models.get("not_registered_cameras", {}).items():
-        group = str(Path(name).parent)
-        if name.startswith("pictures/") and (group in refined or camera["known"]):
-            out[name] = refined.get(group) or CameraModel.from_dict(camera)
-    return out
-
-
 MAX_ANCHOR_VIEWS = 12  # views at confirmed images' poses that a left-out photo is matched against
 
 
@@ -395,10 +376,10 @@ def pose_left_out(ctx: Context, scan: tuple, sensor: np.ndarray | None, images: 
     confirmed = [(np.asarray(p.cam_from_lidar), p.name) for p in images if p.status == "confirmed"]
     views = [confirmed[i] for i in np.unique(np.linspace(0, len(confirmed) - 1, min(MAX_ANCHOR_VIEWS, len(confirmed)))
                                              .astype(int))] if confirmed else []
-    views += scanner_views(scan, sensor)
+    views += scan_views.scanner_views(scan[0], sensor)
     if not views:
-        return [image_poses.not_posed(n, "left out by the SfM, and no view of the scan to pose it from", 0, "no evidence")
-                for n in sorted(cameras)]
+        reason = "left out by the SfM, and no view of the scan to pose it from"
+        return [image_poses.not_posed(n, reason, 0, "no evidence") for n in sorted(cameras)]
     log.info(f"{len(cameras)} photos left out by the SfM: posed against {len(views)} views of the scan")
     posed, _ = pose_from_views(ctx, scan, cameras, views, options)
     return [posed[n] for n in sorted(posed)]

@@ -220,7 +220,7 @@ def run(ctx: Context) -> None:
               "not_registered": sorted(set(frames.image) - {best.image(i).name for i in best.reg_image_ids()})}
     report["not_registered_cameras"] = unregistered_cameras(database, report["not_registered"], groups)
     (out / "models.json").write_text(json.dumps(report, indent=2))
-    ctx.report.update({k: v for k, v in report.items() if k != "not_registered"})
+    ctx.report.update({k: v for k, v in report.items() if k not in ("not_registered", "not_registered_cameras")})
     log.info(f"sfm: {registered}/{len(frames)} images, {best.num_points3D()} points, "
              f"{report['mean_reprojection_error_px']:.2f} px")
 
