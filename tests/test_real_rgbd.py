@@ -16,6 +16,7 @@ import pytest
 import yaml
 
 from icl_scene import FX, FY, build_icl_scene, sensor_depth_m
+from one_line import assert_one_line_error
 from rdc.config import load_config
 from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_angle_deg
 from rdc.geometry.sim3 import Sim3
@@ -232,7 +233,8 @@ def test_a_wrong_manual_registration_stops_the_run(icl_run, tmp_path):
 def test_a_failed_global_search_falls_back_on_photos_posed_from_where_the_scanner_stood(icl_run, tmp_path):
     """The global search made to fail (the only scale it tries is 50 times off: no photo matches any
     hypothesis): the check photos posed against the scan from the scanner's views give the start,
-    and the refined registration lands where the search's did (measured: 0.6-0.8 mm at the cameras)."""
+    and the refined registration lands where the search's did (measured: 0.6-0.8 mm at the cameras).
+    Without the scanner's positions in the scan, the step stops, naming what the search tried."""
     root, _, _ = icl_run
     copy = tmp_path / "scene"
     shutil.copytree(root, copy, copy_function=os.link, ignore=shutil.ignore_patterns("logs", ".resume"))
@@ -250,3 +252,15 @@ def test_a_failed_global_search_falls_back_on_photos_posed_from_where_the_scanne
     searched, fallen_back = (Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
                              for ws in (root / "workspace", copy / "workspace"))
     assert np.linalg.norm(searched.apply(centres) - fallen_back.apply(centres), axis=1).max() < 0.003
+    # without the scanner's positions there is no view to fall back on: one line naming what was tried
+    from rdc.io.pointcloud import read_point_cloud, write_ply
+
+    cloud = read_point_cloud(copy / "input" / "Lidar" / "scan.ply")
+    write_ply(tmp_path / "scan.ply", cloud.xyz, cloud.rgb)
+    os.replace(tmp_path / "scan.ply", copy / "input" / "Lidar" / "scan.ply")  # a new file: the fixture's keeps its own
+    before = (copy / "workspace" / "registration" / "lidar_from_model.txt").read_bytes()
+    result = subprocess.run([sys.executable, "-m", "rdc.cli", "run", "--config", str(copy / "scene.yaml"),
+                             "--until", "register_lidar"], capture_output=True, text=True, cwd=copy)
+    assert_one_line_error(result, "nor do the photos posed from where the scanner stood", "search.json")
+    assert (copy / "workspace" / "registration.rejected" / "search.json").is_file()
+    assert (copy / "workspace" / "registration" / "lidar_from_model.txt").read_bytes() == before

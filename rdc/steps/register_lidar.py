@@ -97,9 +97,9 @@ def run(ctx: Context) -> None:
                 init = similarity_from_scanner_views(ctx, photos, scan, cloud.sensor, options)
                 if init is None:
                     tried = write_failed_search(ctx, failure.tried)
-                raise UserError(f"{failure}, nor do the photos posed from where the scanner stood; what was tried "
-                                f"is in {tried}: give register_lidar.manual_matrix (a 4x4 text file or a MeshLab "
-                                ".mlp)") from None
+                    raise UserError(f"{failure}, nor do the photos posed from where the scanner stood; what was "
+                                    f"tried is in {tried}: give register_lidar.manual_matrix (a 4x4 text file or a "
+                                    "MeshLab .mlp)") from None
                 report["method"] = "photos against the scan + refinement"
                 report["global_search_failed"] = str(failure)
         results = refine(source_xyz, target, init, section, spacing, photos, scan, options, report)
