@@ -118,14 +118,14 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
                                                         options["pnp_max_error_px"], options["min_inliers"])
         if fitted is None:
             return not_posed(photo.name, f"{fit.sum()} correspondences with the scan rendered at its pose "
-                                f"({window:g} px window), no pose with {options['min_inliers']} inliers",
-                                len(points2D), status="no evidence")
+                             f"({window:g} px window), no pose with {options['min_inliers']} inliers",
+                             len(points2D), status="no evidence")
         pose, fit_inliers = fitted, int(inliers.sum())
         inlier2D, inlier3D = points2D[fit][inliers], points3D[fit][inliers]
     held = np.arange(len(points2D)) % HELD_OUT_EVERY == 0
     if held.sum() < options["min_held_out"]:
         return not_posed(photo.name, f"{held.sum()} held-out correspondences (need {options['min_held_out']})",
-                            len(points2D), status="no evidence")
+                         len(points2D), status="no evidence")
     threshold = options["pnp_max_error_px"]
     fitted_errors = _errors(photo, pose, points2D[held], points3D[held])
     start_errors = _errors(photo, start, points2D[held], points3D[held])
