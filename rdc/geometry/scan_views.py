@@ -28,6 +28,8 @@ FOCUSED = 0.8  # a sensor whose lines of sight agree this much (mean resultant l
 DIRECTIONS_PER_POSITION = 6  # otherwise (a tripod scanner all around): this many directions
 MIN_DIRECTION_SHARE = 0.05
 TRIED_VIEWS = 3  # the views with the most feature matches that PnP is tried on
+SEARCH_ERROR_PX = 8.0  # the first PnP's threshold: a render differs from its photo by a few pixels
+FROM_VIEWS = "views of the scan"  # ImagePose.pose_from of a photo no model placed
 
 
 @dataclass
@@ -140,10 +142,6 @@ def pose_from_views(photo: its.Photo, views: list[CandidateView], max_error_px: 
     return best, {"views": len(views), "tried": tried}
 
 
-SEARCH_ERROR_PX = 8.0  # the first PnP's threshold: a render differs from its photo by a few pixels
-FROM_VIEWS = "views of the scan"  # ImagePose.pose_from of a photo no model placed
-
-
 def render_views(scan: tuple, camera: CameraModel, poses: list[tuple[np.ndarray, str]],
                  progress=lambda items, *args, **kwargs: items) -> list[CandidateView]:
     """Candidate views rendered at the photos' matching size (`camera` scaled as their features are)."""
@@ -158,12 +156,13 @@ def views_state(scan: tuple, views: list[CandidateView]) -> tuple:
 
 
 def pose_photo_unit(state: tuple, unit: tuple) -> tuple[image_poses.ImagePose, dict]:
-    """An executor unit: (image path, name, CameraModel, options) posed from the candidate views,
-    then against the scan rendered at that pose (image_poses), confirmed by held-out correspondences."""
+    """An executor unit: (image path, name, CameraModel, options, its Photo with features or None)
+    posed from the candidate views, then against the scan rendered at that pose (image_poses),
+    confirmed by held-out correspondences."""
     scan, views = state
-    path, name, camera, options = unit
+    path, name, camera, options, photo = unit
     try:
-        photo = its.load_photo(path, name, camera, np.eye(4)[:3])
+        photo = photo or its.load_photo(path, name, camera, np.eye(4)[:3])
     except OSError as error:
         return image_poses.not_posed(name, str(error), 0), {"views": len(views), "tried": []}
     start, tried = pose_from_views(photo, views, SEARCH_ERROR_PX, options["min_inliers"])

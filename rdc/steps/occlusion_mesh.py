@@ -36,6 +36,7 @@ from rdc.geometry.camera import CameraModel
 from rdc.geometry.delaunay_mesh import rays_of
 from rdc.geometry.image_to_scan import scaled_camera
 from rdc.geometry.scan_view import visible_points
+from rdc.geometry.poses import camera_center
 from rdc.geometry.sim3 import Sim3
 from rdc.geometry.tiled_mesh import footprint_subsample_index, tile_point_budget, tiled_graph_cut
 from rdc.io.colmap import write_fused_vis
@@ -111,7 +112,7 @@ def model_views(reconstruction: pycolmap.Reconstruction, lidar_from_model: Sim3,
 def views_beyond_model(scan_poses: ScanPoses, first_id: int) -> list:
     """model_views of the photos posed against the scan with no model holding them (the SfM made
     none), numbered from `first_id` on."""
-    return [(first_id + k, camera, pose, -pose[:, :3].T @ pose[:, 3], name)
+    return [(first_id + k, camera, pose, camera_center(pose), name)
             for k, (name, camera, pose) in enumerate(scan_poses.without_model())]
 
 

@@ -311,10 +311,11 @@ def run_without_model(ctx: Context, models: dict) -> None:
     images.update(posed)
     ordered = [images[n] for n in sorted(images)]
     summary = image_poses.summary(ordered)
-    verdict = {"status": "strong" if images_carry(summary, options) else "weak",
+    carried = images_carry(summary, options)
+    verdict = {"status": "strong" if carried else "weak",
                "photos_checked": len(ordered), "photos_confirmed": summary["confirmed"],
                "median_error_px": summary["held_out_error_px_median"],
-               "reasons": [] if images_carry(summary, options) else [
+               "reasons": [] if carried else [
                    f"{summary['confirmed']} of {len(ordered)} photos confirmed against the scan on their own (need "
                    f"{max(options['min_photos'], int(np.ceil(options['min_share'] * len(ordered))))})"]}
     report = {"method": "photos against the scan (no SfM model)", "georegistered": False,
@@ -356,7 +357,8 @@ def similarity_from_scanner_views(ctx: Context, photos: dict, scan: tuple | None
         return None
     log.warning(f"the global search found no registration: posing {len(photos)} photos against {len(views)} views of "
                 "the scan from where the scanner stood")
-    posed, _ = pose_from_views(ctx, scan, {name: photo.camera for name, photo in photos.items()}, views, options)
+    posed, _ = pose_from_views(ctx, scan, {name: photo.camera for name, photo in photos.items()}, views, options,
+                               photos)
     confirmed = sorted(name for name, pose in posed.items() if pose.status == "confirmed")
     log.info(f"{len(confirmed)} of {len(photos)} photos confirmed against the scan from those views")
     if len(confirmed) < max(3, options["min_photos"]):
@@ -385,14 +387,16 @@ def pose_left_out(ctx: Context, scan: tuple, sensor: np.ndarray | None, images: 
     return [posed[n] for n in sorted(posed)]
 
 
-def pose_from_views(ctx: Context, scan: tuple, cameras: dict, poses: list, options: dict) -> tuple[dict, dict]:
+def pose_from_views(ctx: Context, scan: tuple, cameras: dict, poses: list, options: dict,
+                    photos: dict | None = None) -> tuple[dict, dict]:
     """({name: ImagePose}, {name: what was tried}) of the photos posed from candidate views at
-    `poses` ([(cam_from_lidar, source)]), the views rendered once per camera."""
+    `poses` ([(cam_from_lidar, source)]), the views rendered once per camera; `photos` those
+    already loaded with their features (the registration's check)."""
     posed, tried = {}, {}
     for camera in sorted(set(cameras.values()), key=str):
         names = sorted(n for n, c in cameras.items() if c == camera)
         views = scan_views.render_views(scan, camera, poses, ctx.progress)
-        units = [(ctx.workspace.root / name, name, camera, options) for name in names]
+        units = [(ctx.workspace.root / name, name, camera, options, (photos or {}).get(name)) for name in names]
         setup = Setup(scan_views.views_state, (scan, views))
         results = ctx.executor.map(scan_views.pose_photo_unit, units, setup, ctx.section["image_workers"], ordered=True)
         for name, (pose, attempt) in zip(names, ctx.progress(results, "photos posed from the views", total=len(units),
