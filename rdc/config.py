@@ -170,6 +170,10 @@ SCHEMA: dict[str, Any] = {
                                    "confirmed against the scan", min=1),
         "image_workers": _opt(1, int, "images posed against the scan in parallel processes (0: one per core; "
                               "each image's poses are the same whatever the count)", min=0),
+        "joint_adjustment": _opt(True, bool, "after each image is posed on its own, adjust the confirmed images "
+                                 "together: the SfM's feature tracks between them and their correspondences with "
+                                 "the scan in one bundle adjustment; each keeps the adjusted pose only where its "
+                                 "held-out correspondences agree with it as well"),
         "icp_min_points": _opt(500, int, "the ICP runs only when the reconstruction has this many reliable "
                                "points (fewer: the photos alone register it)", min=20),
         "initial_distance_m": _opt(2.0, float, "first ICP correspondence distance (georegistration error)",

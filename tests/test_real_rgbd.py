@@ -161,6 +161,7 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
     spacing = json.loads((ws / "lidar" / "summary.json").read_text())["median_spacing_m"]
     options = image_options({key: option.default for key, option in SCHEMA["register_lidar"].items()})
     model = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
+    images = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
     turn = Rotation.from_rotvec(np.radians(1.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
     for frame in truth["test_frames"]:
         image = model.find_image_with_name(f"pictures/room/{frame}.png")
@@ -177,6 +178,27 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
                   f"correspondences within 3 px, {posed.start_agree:.0%} at the moved pose)")
         assert posed.status == "confirmed" and posed.pose_from == "scan"
         assert center_mm < 10 and angle < 0.3  # measured 5.2-7.0 mm, 0.16-0.21 deg (the similarity: 6.9-7.4)
+        # then adjusted together with the four others (posed from their registered poses) and the
+        # SfM's feature tracks between them
+        others = [image_poses.pose_image(its.load_photo(ws / name, name, _camera(model, images, name), np.eye(4)[:3]),
+                                         (cloud.xyz, cloud.rgb, spacing), np.asarray(entry["cam_from_lidar"]), options,
+                                         start_is_fitted=True)
+                  for name, entry in sorted(images.items()) if name != image.name]
+        report = image_poses.adjust_jointly([posed, *others], ws / "sfm" / "database.db", options["pnp_max_error_px"])
+        joint_mm, joint_angle = _off_reference(np.asarray(posed.cam_from_lidar), reference)
+        with capsys.disabled():
+            print(f"icl-nuim frame {frame} moved, then adjusted with the others ({report['tracks']} tracks): "
+                  f"{joint_mm:.1f} mm, {joint_angle:.3f} deg ({posed.adjustment})")
+        assert posed.adjusted and joint_mm < center_mm and joint_angle < angle  # measured 5.2 / 4.6 mm, 0.13 / 0.12 deg
+
+
+def _camera(model, images: dict, name: str):
+    """An image's camera: the model's, or image_poses.json's for a photo the SfM left out."""
+    from rdc.geometry.camera import CameraModel
+
+    if "camera" in images[name]:
+        return CameraModel.from_dict(images[name]["camera"])
+    return CameraModel.from_pycolmap(model.find_image_with_name(name).camera)
 
 
 def test_a_weak_similarity_is_refitted_to_the_images_confirmed_alone(icl_run):

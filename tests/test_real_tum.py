@@ -80,9 +80,13 @@ def test_the_poses_against_the_motion_capture(tum_run, capsys):
         with capsys.disabled():
             print(f"\ntum frame {frame}: {centres[-1]:.1f} mm, {angles[-1]:.3f} deg from the motion capture after one "
                   f"similarity ({raw_mm:.1f} mm, {raw_deg:.3f} deg before)")
-    # measured: 1.4-14.1 mm (median 6.1), 0.06-0.84 deg (median 0.23); the issue asks 1 cm / 0.3 deg each
+    # measured, adjusted together: 0.7-14.2 mm (median 4.1), 0.07-0.80 deg (median 0.23), 6 of 9 within
+    # 1 cm and 0.3 deg (posed alone: median 5.5 mm, 0.22 deg, max 14.3 mm, 0.85 deg); the issue asks
+    # 1 cm / 0.3 deg each, where the camera turns 0.3-0.44 deg and moves 3-5 mm in 10 ms
     assert np.median(centres) < 10 and np.median(angles) < 0.4
     assert max(centres) < 25 and max(angles) < 1.2
+    adjustment = json.loads((root / "workspace" / "registration" / "report.json").read_text())["joint_adjustment"]
+    assert adjustment["images"] == len(frames) and adjustment["taken"] >= 5 and adjustment["tracks"] > 500, adjustment
 
 
 def test_ground_truth_of_the_frame_left_out_against_its_sensor_depth(tum_run, capsys):

@@ -12,13 +12,15 @@ shrinking as the pose improves.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field, fields
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from rdc.geometry import image_to_scan as its
+from rdc.geometry import joint_adjustment
+from rdc.geometry.joint_adjustment import Evidence
 from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_angle_deg
 from rdc.geometry.scan_view import ScanView, render_scan
 
@@ -42,9 +44,15 @@ class ImagePose:
     held_out_agree: float | None = None  # share of the held-out correspondences within pnp_max_error_px
     start_agree: float | None = None  # the same under the similarity's pose
     move_sigma: float | None = None  # the fitted pose's distance from the similarity's, in its own standard deviations
+    adjusted: bool | None = None  # its pose adjusted jointly with the other images (None: not tried)
+    adjustment: str = ""  # why its adjusted pose was not taken, or that it was
+    unadjusted_error_px: float | None = None  # held_out_error_px at the pose it had before the adjustment
+    adjustment_moved_m: float | None = None  # the camera centre's move by the adjustment
+    adjustment_moved_deg: float | None = None
+    evidence: Evidence | None = field(default=None, repr=False, compare=False)  # its correspondences (not written)
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "evidence"}
 
 
 def lift_to_surface(view: ScanView, xyz: np.ndarray, pixels: np.ndarray, half_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -147,7 +155,8 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
     return ImagePose(photo.name, "unconfirmed" if reason else "confirmed", reason, pose.tolist(), len(points2D),
                      fit_inliers, int(held.sum()), _median(fitted_errors[agree]), _median(start_errors[start_errors <= threshold]),
                      moved_m, moved_deg, "scan" if from_scan else "similarity",
-                     float(agree.mean()), float((start_errors <= threshold).mean()), significance)
+                     float(agree.mean()), float((start_errors <= threshold).mean()), significance,
+                     evidence=Evidence(photo.camera, inlier2D, inlier3D, points2D[held], points3D[held]))
 
 
 # A pose fitted alone is taken over the similarity's only where the move between them is far beyond
@@ -199,6 +208,56 @@ def not_posed(name: str, reason: str, count: int, status: str = "unconfirmed") -
     return ImagePose(name, status, reason, None, count, 0, 0, None, None, None, None)
 
 
+def adjust_jointly(images: list[ImagePose], database_path, threshold_px: float) -> dict:
+    """The confirmed images' poses adjusted jointly (rdc.geometry.joint_adjustment), each taken where
+    its held-out correspondences agree with it about as well as with the pose it had (within 0.5 px
+    in median and 5 points in share: their own noise on ~50 correspondences); the images are
+    changed in place. Returns the adjustment's figures for the report."""
+    posed = {p.name: p for p in images if p.status == "confirmed" and p.evidence is not None}
+    if len(posed) < 2:
+        return {"images": len(posed), "skipped": "fewer than two confirmed images"}
+    names = sorted(posed)
+    cameras = {n: posed[n].evidence.camera for n in names}
+    poses = {n: np.asarray(posed[n].cam_from_lidar, float) for n in names}
+    sizes = joint_adjustment.database_sizes(database_path, names)
+    scale = {n: np.array([cameras[n].width / sizes[n][0], cameras[n].height / sizes[n][1]]) for n in sizes}
+    tracks = [[(n, xy * scale[n]) for n, xy in track]
+              for track in joint_adjustment.tracks_from_database(database_path, names)]
+    points, tracks = joint_adjustment.triangulate(tracks, cameras, poses)
+    adjusted, _ = joint_adjustment.adjust(cameras, poses, {n: posed[n].evidence for n in names}, tracks, points)
+    for name in names:
+        _take_if_as_good(posed[name], adjusted[name], threshold_px)
+    taken = [posed[n] for n in names if posed[n].adjusted]
+    return {"images": len(names), "tracks": len(tracks), "observations": int(sum(len(t) for t in tracks)),
+            "taken": len(taken),
+            "moved_m_median": _median(np.array([p.adjustment_moved_m for p in taken])),
+            "moved_deg_median": _median(np.array([p.adjustment_moved_deg for p in taken])),
+            "held_out_error_px_median": _median(np.array([p.held_out_error_px for p in taken])),
+            "unadjusted_error_px_median": _median(np.array([p.unadjusted_error_px for p in taken]))}
+
+
+def _take_if_as_good(image: ImagePose, adjusted: np.ndarray, threshold_px: float) -> None:
+    before = joint_adjustment.held_out_errors(image.evidence, np.asarray(image.cam_from_lidar, float))
+    after = joint_adjustment.held_out_errors(image.evidence, adjusted)
+    agree_before, agree_after = float((before <= threshold_px).mean()), float((after <= threshold_px).mean())
+    median_before = _median(before[before <= threshold_px])
+    median_after = _median(after[after <= threshold_px])
+    image.unadjusted_error_px = median_before
+    image.adjustment_moved_m = float(np.linalg.norm(camera_center(adjusted) - camera_center(np.asarray(image.cam_from_lidar))))
+    image.adjustment_moved_deg = rotation_angle_deg(adjusted[:, :3], np.asarray(image.cam_from_lidar)[:, :3])
+    worse = (median_after is None or agree_after < agree_before - 0.05
+             or (median_before is not None and median_after > median_before + 0.5))
+    image.adjusted = not worse
+    if worse:
+        image.adjustment = (f"not taken: its held-out correspondences agree worse with it ({agree_after:.0%} within "
+                            f"{threshold_px:g} px, median {median_after or float('nan'):.2f} px, against "
+                            f"{agree_before:.0%}, {median_before or float('nan'):.2f} px)")
+        return
+    image.adjustment = "taken"
+    image.cam_from_lidar = adjusted[:3].tolist()
+    image.held_out_error_px, image.held_out_agree = median_after, agree_after
+
+
 def summary(poses: list[ImagePose]) -> dict:
     """Counts and medians over the images, and the unconfirmed images by name."""
     confirmed = [p for p in poses if p.status == "confirmed"]
@@ -211,6 +270,7 @@ def summary(poses: list[ImagePose]) -> dict:
             "moved_m_median": median([p.moved_m for p in confirmed if p.pose_from == "scan"]),
             "moved_deg_median": median([p.moved_deg for p in confirmed if p.pose_from == "scan"]),
             "sfm_contradicted": contradicted(confirmed),
+            "adjusted_jointly": sum(bool(p.adjusted) for p in confirmed),
             "unconfirmed": {p.name: p.reason for p in poses if p.status == "unconfirmed"},
             "without_evidence": {p.name: p.reason for p in poses if p.status == "no evidence"}}
 

@@ -129,8 +129,10 @@ def run(ctx: Context) -> None:
         left_out = left_out_cameras(reconstruction, models)
         if left_out:
             images += pose_left_out(ctx, scan, cloud.sensor, images, left_out, options)
-            report["images"] = {**image_poses.summary(images), "left_out_by_the_sfm": sorted(left_out),
-                                "carry_a_weak_similarity": report["images"]["carry_a_weak_similarity"]}
+        report["joint_adjustment"] = adjust_jointly(ctx, images, options,
+                                                    placed_by_icp=chosen == "icp" and verdict["status"] == "strong")
+        report["images"] = {**image_poses.summary(images), "left_out_by_the_sfm": sorted(left_out),
+                            "carry_a_weak_similarity": report["images"]["carry_a_weak_similarity"]}
     quality = quality_report(source_xyz, cloud.xyz, transform, section, spacing)
     holes = uncovered_areas(quality["aligned"], quality["distances"], section["coverage_distance_m"],
                             section["coverage_cell_m"])
@@ -199,6 +201,30 @@ def pose_images(ctx: Context, reconstruction: pycolmap.Reconstruction, scan: tup
     setup = Setup(image_poses.scan_state, scan)
     results = ctx.executor.map(image_poses.pose_image_unit, units, setup, ctx.section["image_workers"], ordered=True)
     return list(ctx.progress(results, "images posed against the scan", total=len(units), unit="image"))
+
+
+def adjust_jointly(ctx: Context, images: list, options: dict, placed_by_icp: bool = False) -> dict:
+    """The confirmed images adjusted together (image_poses.adjust_jointly) with the SfM's feature
+    tracks between them: its database's verified matches, there even where it made no model. Not
+    where the ICP placed the model and the photos confirmed it: the SfM's points on the scan are
+    then stronger evidence than the photos' correspondences with its renders (on the small scene,
+    drone photos 15 m away at 640 px, a pixel is 3 cm there: adjusted, the cameras were 14 mm from
+    the truth, median, against 12 mm, and 62 mm at worst against 28)."""
+    database = ctx.read("sfm") / "database.db"
+    if not ctx.section["joint_adjustment"]:
+        return {"skipped": "register_lidar.joint_adjustment: false"}
+    if placed_by_icp:
+        return {"skipped": "the ICP placed the model and the photos confirm it"}
+    if not database.is_file():
+        return {"skipped": f"no {database}"}
+    adjustment = image_poses.adjust_jointly(images, database, options["pnp_max_error_px"])
+    if "taken" in adjustment:
+        log.info(f"{adjustment['images']} confirmed images adjusted together ({adjustment['tracks']} feature tracks "
+                 f"between them): {adjustment['taken']} take the adjusted pose"
+                 + (f", moved {adjustment['moved_m_median'] * 1000:.1f} mm, {adjustment['moved_deg_median']:.3f} deg "
+                    f"median; held-out correspondences {adjustment['unadjusted_error_px_median']:.2f} -> "
+                    f"{adjustment['held_out_error_px_median']:.2f} px" if adjustment["taken"] else ""))
+    return adjustment
 
 
 def refit_to_images(reconstruction: pycolmap.Reconstruction, images: list, transform: np.ndarray) -> np.ndarray:
@@ -310,6 +336,7 @@ def run_without_model(ctx: Context, models: dict) -> None:
                 posed[name] = pose
     images.update(posed)
     ordered = [images[n] for n in sorted(images)]
+    adjustment = adjust_jointly(ctx, ordered, options)
     summary = image_poses.summary(ordered)
     carried = images_carry(summary, options)
     verdict = {"status": "strong" if carried else "weak",
@@ -319,7 +346,8 @@ def run_without_model(ctx: Context, models: dict) -> None:
                    f"{summary['confirmed']} of {len(ordered)} photos confirmed against the scan on their own (need "
                    f"{max(options['min_photos'], int(np.ceil(options['min_share'] * len(ordered))))})"]}
     report = {"method": "photos against the scan (no SfM model)", "georegistered": False,
-              "sfm_failed": models["failed"], "scale": 1.0, "images": summary, "verdict": verdict,
+              "sfm_failed": models["failed"], "scale": 1.0, "images": summary, "joint_adjustment": adjustment,
+              "verdict": verdict,
               "views": {"scanner": len(scanner)}, "tried": tried}
     out = ctx.output("registration", directory=True)
     np.savetxt(out / "lidar_from_model.txt", np.eye(4), fmt="%.12g")

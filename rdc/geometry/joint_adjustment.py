@@ -1,0 +1,250 @@
+"""Every confirmed image adjusted jointly against the scan and the other images, after each was posed
+on its own (rdc.geometry.image_poses): the registration is then no longer one rigid similarity.
+
+One robust bundle adjustment (COLMAP's, intrinsics fixed) over two kinds of evidence: the tracks
+between the images (the SfM's verified feature matches, triangulated at the images' current poses,
+points free) and each image's correspondences with the scan (the scan points fixed), those the image
+was posed on. The tracks hold the images together to the SfM's precision (under a pixel); the scan
+holds the whole in place. Each image's held-out correspondences, which neither its posing nor this
+adjustment saw, judge the adjusted pose against the one it had.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+from rdc.geometry.camera import CameraModel
+
+LOSS_SCALE_PX = 3.0
+MAX_TRACK_ERROR_PX = 3.0  # a triangulated track's observations kept within this of its point
+MIN_TRACK_ANGLE_DEG = 0.5  # a track seen along nearly one ray only constrains the rotation: kept above this
+WITNESS_ID = 2**30  # image and camera id of the fixed witness (see _witness)
+
+
+@dataclass
+class Evidence:
+    """An image's correspondences with the scan, at its matching size (rdc.geometry.image_to_scan)."""
+    camera: CameraModel  # at the matching size
+    fit2D: np.ndarray  # (M, 2) the PnP inliers it was posed on
+    fit3D: np.ndarray  # (M, 3) their scan points
+    held2D: np.ndarray  # (K, 2) held out: never fitted
+    held3D: np.ndarray
+
+
+def tracks_from_database(database_path, names: list[str]) -> list[list[tuple[str, np.ndarray]]]:
+    """The tracks between `names` that the SfM's database holds: verified matches joined across image
+    pairs ([(name, xy at the database camera's size)] per track); a track that meets one image twice
+    is dropped (a chain of wrong matches)."""
+    database = pycolmap.Database.open(str(database_path))
+    try:
+        images = {image.image_id: image for image in database.read_all_images() if image.name in set(names)}
+        keypoints = {i: np.asarray(database.read_keypoints(i))[:, :2] for i in images}
+        pair_ids, geometries = database.read_two_view_geometries()
+        parent: dict[tuple[int, int], tuple[int, int]] = {}
+
+        def root(node):
+            while parent.setdefault(node, node) != node:
+                parent[node] = parent[parent[node]]
+                node = parent[node]
+            return node
+
+        for pair_id, geometry in sorted(zip(pair_ids, geometries), key=lambda pg: pg[0]):
+            first, second = pycolmap.pair_id_to_image_pair(pair_id)
+            if first not in images or second not in images:
+                continue
+            for a, b in np.asarray(geometry.inlier_matches).reshape(-1, 2):
+                ra, rb = root((first, int(a))), root((second, int(b)))
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+        members: dict[tuple[int, int], list[tuple[int, int]]] = {}
+        for node in sorted(parent):
+            members.setdefault(root(node), []).append(node)
+    finally:
+        database.close()
+    tracks = []
+    for nodes in members.values():
+        seen = [image_id for image_id, _ in nodes]
+        if len(nodes) >= 2 and len(set(seen)) == len(seen):
+            tracks.append([(images[i].name, keypoints[i][k]) for i, k in nodes])
+    return tracks
+
+
+def database_sizes(database_path, names: list[str]) -> dict[str, tuple[int, int]]:
+    """{name: (width, height)} of each image's camera in the SfM's database (its keypoints' frame)."""
+    database = pycolmap.Database.open(str(database_path))
+    try:
+        sizes = {}
+        for image in database.read_all_images():
+            if image.name in set(names):
+                camera = database.read_camera(image.camera_id)
+                sizes[image.name] = (camera.width, camera.height)
+        return sizes
+    finally:
+        database.close()
+
+
+def triangulate(tracks: list, cameras: dict, poses: dict) -> tuple[np.ndarray, list]:
+    """(points (T, 3), tracks kept): each track's point nearest its rays (the images' current poses),
+    its worst observation dropped while beyond MAX_TRACK_ERROR_PX (twice at most), the rest within it,
+    seen from rays MIN_TRACK_ANGLE_DEG apart."""
+    if not tracks:
+        return np.zeros((0, 3)), []
+    owner = np.concatenate([np.full(len(track), k) for k, track in enumerate(tracks)])
+    observations = [obs for track in tracks for obs in track]
+    centres, rays = _rays(observations, cameras, poses)
+    active = np.ones(len(observations), bool)
+    for _ in range(3):
+        points = _nearest_to_rays(centres, rays, owner, active, len(tracks))
+        errors = _reprojection_errors(observations, points[owner], cameras, poses)
+        bad = active & (errors > MAX_TRACK_ERROR_PX)
+        if not bad.any():
+            break
+        worst = np.full(len(tracks), -1.0)
+        np.maximum.at(worst, owner[bad], errors[bad])
+        active &= ~(bad & (errors >= worst[owner]))
+    active &= errors <= MAX_TRACK_ERROR_PX
+    kept_tracks, kept_points = [], []
+    for k in range(len(tracks)):
+        rows = np.flatnonzero((owner == k) & active)
+        if len(rows) < 2 or not np.isfinite(points[k]).all():
+            continue
+        directions = points[k] - centres[rows]
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        widest = np.degrees(np.arccos(np.clip((directions @ directions.T).min(), -1, 1)))
+        if widest >= MIN_TRACK_ANGLE_DEG:
+            kept_tracks.append([observations[r] for r in rows])
+            kept_points.append(points[k])
+    return np.array(kept_points).reshape(-1, 3), kept_tracks
+
+
+def _nearest_to_rays(centres, rays, owner, active, count) -> np.ndarray:
+    """Each track's point nearest (least squares) to its active rays; NaN where they are parallel."""
+    projector = np.eye(3) - rays[:, :, None] * rays[:, None, :]  # onto the plane across each ray
+    projector[~active] = 0.0
+    normal, right = np.zeros((count, 3, 3)), np.zeros((count, 3))
+    np.add.at(normal, owner, projector)
+    np.add.at(right, owner, np.einsum("nij,nj->ni", projector, centres))
+    solvable = np.linalg.cond(normal) < 1e8
+    points = np.full((count, 3), np.nan)
+    points[solvable] = np.linalg.solve(normal[solvable], right[solvable][:, :, None])[:, :, 0]
+    return points
+
+
+def _rays(observations, cameras: dict, poses: dict) -> tuple[np.ndarray, np.ndarray]:
+    centres, rays = np.zeros((len(observations), 3)), np.zeros((len(observations), 3))
+    by_name: dict[str, list[int]] = {}
+    for k, (name, _) in enumerate(observations):
+        by_name.setdefault(name, []).append(k)
+    for name, rows in by_name.items():
+        pose = poses[name]
+        xy = np.array([observations[r][1] for r in rows], float)
+        normalized = np.asarray(cameras[name].to_pycolmap().cam_from_img(xy))
+        directions = np.c_[normalized, np.ones(len(rows))] @ pose[:, :3]  # lidar_from_cam rotation applied
+        rays[rows] = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+        centres[rows] = -pose[:, :3].T @ pose[:, 3]
+    return centres, rays
+
+
+def _reprojection_errors(observations, points: np.ndarray, cameras: dict, poses: dict) -> np.ndarray:
+    errors = np.full(len(observations), np.inf)
+    by_name: dict[str, list[int]] = {}
+    for k, (name, _) in enumerate(observations):
+        by_name.setdefault(name, []).append(k)
+    for name, rows in by_name.items():
+        rows = np.array(rows)
+        xy = np.array([observations[r][1] for r in rows], float)
+        in_camera = points[rows] @ poses[name][:, :3].T + poses[name][:, 3]
+        front = np.isfinite(in_camera).all(axis=1) & (in_camera[:, 2] > 1e-6)
+        if front.any():
+            errors[rows[front]] = np.linalg.norm(cameras[name].project(in_camera[front]) - xy[front], axis=1)
+    return errors
+
+
+def adjust(cameras: dict, poses: dict, evidence: dict, tracks: list, points: np.ndarray) -> tuple[dict, np.ndarray]:
+    """({name: cam_from_lidar 3x4}, the tracks' points (T, 3)) after one bundle adjustment of the images' poses and the tracks'
+    points, the scan's correspondences (`evidence[name].fit2D/fit3D`) fixed; intrinsics fixed.
+    `cameras`, `poses`, `tracks` ([(name, xy)] at the images' matching size) as triangulate's."""
+    names = sorted(poses)
+    reconstruction, config = pycolmap.Reconstruction(), pycolmap.BundleAdjustmentConfig()
+    camera_ids: dict[CameraModel, int] = {}
+    rows: dict[str, list[np.ndarray]] = {name: [] for name in names}
+    for index, track in enumerate(tracks):
+        for name, xy in track:
+            rows[name].append(np.asarray(xy, float))
+    track_rows = {name: len(rows[name]) for name in names}
+    scan_xyz, scan_obs = [], []
+    for name in names:
+        rows[name].extend(np.asarray(evidence[name].fit2D, float))
+        scan_xyz.append(np.asarray(evidence[name].fit3D, float))
+        scan_obs.extend((name, track_rows[name] + k) for k in range(len(evidence[name].fit3D)))
+    image_ids = {}
+    for image_id, name in enumerate(names, start=1):
+        camera = cameras[name]
+        if camera not in camera_ids:
+            colmap_camera = camera.to_pycolmap()
+            colmap_camera.camera_id = len(camera_ids) + 1
+            reconstruction.add_camera_with_trivial_rig(colmap_camera)
+            camera_ids[camera] = colmap_camera.camera_id
+            config.set_constant_cam_intrinsics(colmap_camera.camera_id)
+        keypoints = np.array(rows[name], float).reshape(-1, 2)
+        image = pycolmap.Image(name=name, keypoints=keypoints, camera_id=camera_ids[camera], image_id=image_id)
+        reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(poses[name], float)[:3]))
+        config.add_image(image_id)
+        image_ids[name] = image_id
+    counters, track_ids = {name: 0 for name in names}, []
+    for point, track in zip(points, tracks):
+        colmap_track = pycolmap.Track()
+        for name, _ in track:
+            colmap_track.add_element(image_ids[name], counters[name])
+            counters[name] += 1
+        track_ids.append(reconstruction.add_point3D(np.asarray(point, float), colmap_track))
+        config.add_variable_point(track_ids[-1])
+    scan_xyz = np.concatenate(scan_xyz) if scan_xyz else np.zeros((0, 3))
+    witness = _witness(reconstruction, config, scan_xyz)
+    for k, ((name, row), xyz) in enumerate(zip(scan_obs, scan_xyz)):
+        colmap_track = pycolmap.Track()
+        colmap_track.add_element(image_ids[name], row)
+        colmap_track.add_element(witness, k)
+        config.add_constant_point(reconstruction.add_point3D(xyz, colmap_track))
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = LOSS_SCALE_PX
+    options.ceres.solver_options.num_threads = 1  # the same poses every run (see rdc.geometry.refine)
+    pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve()
+    adjusted_points = np.array([reconstruction.point3D(point_id).xyz for point_id in track_ids]).reshape(-1, 3)
+    return ({name: np.asarray(reconstruction.image(image_ids[name]).cam_from_world().matrix()) for name in names},
+            adjusted_points)
+
+
+def _witness(reconstruction: pycolmap.Reconstruction, config: pycolmap.BundleAdjustmentConfig,
+             xyz: np.ndarray) -> int:
+    """A fixed image far away that sees every fixed scan point exactly where it projects: COLMAP's
+    adjustment wants two observations per point, and this one's residual is zero with every one of its
+    parameters constant, so it weighs nothing."""
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=1, height=1, params=[1.0, 0.0, 0.0], camera_id=WITNESS_ID)
+    reconstruction.add_camera_with_trivial_rig(camera)
+    config.set_constant_cam_intrinsics(WITNESS_ID)
+    centre = xyz.mean(axis=0) if len(xyz) else np.zeros(3)
+    far = 1e3 * max(float(np.ptp(xyz, axis=0).max()) if len(xyz) else 1.0, 1.0)
+    pose = np.c_[np.eye(3), np.array([0.0, 0.0, far]) - centre]
+    in_camera = xyz @ pose[:, :3].T + pose[:, 3]
+    keypoints = in_camera[:, :2] / in_camera[:, 2:]
+    image = pycolmap.Image(name="witness", keypoints=keypoints.reshape(-1, 2), camera_id=WITNESS_ID, image_id=WITNESS_ID)
+    reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pose))
+    config.add_image(WITNESS_ID)
+    config.set_constant_rig_from_world_pose(reconstruction.image(WITNESS_ID).frame_id)
+    return WITNESS_ID
+
+
+def held_out_errors(evidence: Evidence, cam_from_lidar: np.ndarray) -> np.ndarray:
+    """Each held-out correspondence's reprojection error (px) under a pose (inf behind the camera)."""
+    in_camera = evidence.held3D @ cam_from_lidar[:, :3].T + cam_from_lidar[:, 3]
+    errors = np.full(len(in_camera), np.inf)
+    front = in_camera[:, 2] > 1e-6
+    errors[front] = np.linalg.norm(evidence.camera.project(in_camera[front]) - evidence.held2D[front], axis=1)
+    return errors
