@@ -7,7 +7,8 @@ plane through the scan points splatted around the render's feature (the z-buffer
 the nearest point of a splat, biased towards the camera on slanted surfaces). The pose is fitted by
 RANSAC PnP on four fifths of the correspondences; the other fifth, never fitted, is the evidence:
 its reprojection error under the fitted pose confirms the image or not. Two rounds, the window
-shrinking as the pose improves.
+shrinking as the pose improves; the scan is rendered again for the second only where the first
+moved the pose by more than REUSE_RENDER_PX.
 """
 
 from __future__ import annotations
@@ -85,15 +86,23 @@ def lift_to_surface(view: ScanView, xyz: np.ndarray, pixels: np.ndarray, half_px
     return (points[ok] - translation) @ rotation, ok
 
 
-def correspondences(photo: its.Photo, scan: tuple, cam_from_lidar: np.ndarray, window_px: float):
-    """(points2D (M, 2) of the photo, points3D (M, 3) of the scan) from the scan rendered at `cam_from_lidar`."""
+def render_features(photo: its.Photo, scan: tuple, cam_from_lidar: np.ndarray) -> tuple:
+    """(view, keypoints, descriptors): the scan rendered at `cam_from_lidar` and its features."""
     xyz, rgb, spacing_m = scan
     view = render_scan(xyz, rgb, photo.camera, cam_from_lidar, spacing_m)
     mask = np.isfinite(view.depth_m).astype(np.uint8) * 255
     keypoints, descriptors = its.sift(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY), mask=mask)
+    return view, keypoints, descriptors
+
+
+def correspondences(photo: its.Photo, scan: tuple, rendered: tuple, window_px: float):
+    """(points2D (M, 2) of the photo, points3D (M, 3) of the scan) from a render's features
+    (render_features), matched with the photo's within `window_px`."""
+    view, keypoints, descriptors = rendered
     pairs = its.match_near(photo.keypoints, photo.descriptors, keypoints, descriptors, window_px)
     if not len(pairs):
         return np.zeros((0, 2)), np.zeros((0, 3))
+    xyz, _, spacing_m = scan
     points3D, lifted = lift_to_surface(view, xyz, keypoints[pairs[:, 1]], lift_window_px(view, photo.camera, spacing_m))
     return photo.keypoints[pairs[:, 0]][lifted], points3D
 
@@ -104,6 +113,20 @@ def lift_window_px(view: ScanView, camera, spacing_m: float) -> int:
     seen = np.isfinite(view.depth_m)
     depth = max(float(np.median(view.depth_m[seen])), 1e-6) if seen.any() else 1.0
     return int(np.clip(np.ceil(0.5 * focal * spacing_m / depth), 1, 4)) + 1
+
+
+# A render is used again for the next, narrower window where the pose fitted on it moves its
+# correspondences less than this in the image: rendered there, the scan would look the same.
+REUSE_RENDER_PX = 2.0
+
+
+def _shift_px(camera, before: np.ndarray, after: np.ndarray, points3D: np.ndarray) -> float:
+    """The largest move in the image of `points3D` (the fit's inliers) from one pose to another."""
+    ahead = [points3D @ pose[:, :3].T + pose[:, 3] for pose in (before, after)]
+    front = (ahead[0][:, 2] > 1e-6) & (ahead[1][:, 2] > 1e-6)
+    if not front.any():
+        return np.inf
+    return float(np.linalg.norm(camera.project(ahead[1][front]) - camera.project(ahead[0][front]), axis=1).max())
 
 
 def _errors(photo: its.Photo, cam_from_lidar: np.ndarray, points2D: np.ndarray, points3D: np.ndarray) -> np.ndarray:
@@ -119,8 +142,11 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
     """One image against the scan, from `start` (its cam_from_lidar through the similarity, or a
     rough pose against the scan itself where `start_is_fitted`: the fitted pose is then taken)."""
     pose, fit_inliers, points2D, points3D = np.asarray(start, float)[:3], 0, np.zeros((0, 2)), np.zeros((0, 3))
+    rendered, rendered_at = None, None
     for window in windows:
-        points2D, points3D = correspondences(photo, scan, pose, window)
+        if rendered is None or _shift_px(photo.camera, rendered_at, pose, inlier3D) > REUSE_RENDER_PX:
+            rendered, rendered_at = render_features(photo, scan, pose), pose
+        points2D, points3D = correspondences(photo, scan, rendered, window)
         fit = np.arange(len(points2D)) % HELD_OUT_EVERY != 0
         fitted, inliers = its.pose_from_correspondences(points2D[fit], points3D[fit], photo.camera,
                                                         options["pnp_max_error_px"], options["min_inliers"])
