@@ -8,7 +8,7 @@ the nearest point of a splat, biased towards the camera on slanted surfaces). Th
 RANSAC PnP on four fifths of the correspondences; the other fifth, never fitted, is the evidence:
 its reprojection error under the fitted pose confirms the image or not. Two rounds, the window
 shrinking as the pose improves; the scan is rendered again for the second only where the first
-moved the pose by more than REUSE_RENDER_PX.
+moved the pose by more than its.REUSE_RENDER_PX.
 """
 
 from __future__ import annotations
@@ -115,20 +115,6 @@ def lift_window_px(view: ScanView, camera, spacing_m: float) -> int:
     return int(np.clip(np.ceil(0.5 * focal * spacing_m / depth), 1, 4)) + 1
 
 
-# A render is used again for the next, narrower window where the pose fitted on it moves its
-# correspondences less than this in the image: rendered there, the scan would look the same.
-REUSE_RENDER_PX = 2.0
-
-
-def _shift_px(camera, before: np.ndarray, after: np.ndarray, points3D: np.ndarray) -> float:
-    """The largest move in the image of `points3D` (the fit's inliers) from one pose to another."""
-    ahead = [points3D @ pose[:, :3].T + pose[:, 3] for pose in (before, after)]
-    front = (ahead[0][:, 2] > 1e-6) & (ahead[1][:, 2] > 1e-6)
-    if not front.any():
-        return np.inf
-    return float(np.linalg.norm(camera.project(ahead[1][front]) - camera.project(ahead[0][front]), axis=1).max())
-
-
 def _errors(photo: its.Photo, cam_from_lidar: np.ndarray, points2D: np.ndarray, points3D: np.ndarray) -> np.ndarray:
     points_cam = points3D @ cam_from_lidar[:, :3].T + cam_from_lidar[:, 3]
     errors = np.full(len(points_cam), np.inf)
@@ -144,7 +130,7 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
     pose, fit_inliers, points2D, points3D = np.asarray(start, float)[:3], 0, np.zeros((0, 2)), np.zeros((0, 3))
     rendered, rendered_at = None, None
     for window in windows:
-        if rendered is None or _shift_px(photo.camera, rendered_at, pose, inlier3D) > REUSE_RENDER_PX:
+        if rendered is None or its.image_shift_px(photo.camera, rendered_at, pose, inlier3D) > its.REUSE_RENDER_PX:
             rendered, rendered_at = render_features(photo, scan, pose), pose
         points2D, points3D = correspondences(photo, scan, rendered, window)
         fit = np.arange(len(points2D)) % HELD_OUT_EVERY != 0

@@ -36,6 +36,23 @@ class Photo:
     cam_from_model: np.ndarray  # 3x4, the SfM pose
     keypoints: np.ndarray = field(default=None)  # (N, 2) COLMAP pixel coordinates
     descriptors: np.ndarray = field(default=None)
+    render: "RenderedFeatures | None" = field(default=None, repr=False)  # its last render (photo_evidence)
+
+
+@dataclass
+class RenderedFeatures:
+    """The scan rendered at a photo's pose: the render's features and the scan point under each."""
+    cam_from_lidar: np.ndarray  # 3x4, where it was rendered
+    keypoints: np.ndarray  # (N, 2)
+    descriptors: np.ndarray  # (N, 128)
+    points3D: np.ndarray  # (N, 3), NaN where the render has no depth
+    covered: float  # share of the render that the scan covers
+
+
+# A render is used again where the pose it is wanted at moves its points less than this in the image
+# (the registration's passes and alternatives differ by a pixel or so; a pose fitted on the render):
+# rendered there, the scan would look the same.
+REUSE_RENDER_PX = 2.0
 
 
 @dataclass
@@ -157,10 +174,9 @@ def photo_evidence(photo: Photo, xyz: np.ndarray, rgb: np.ndarray, spacing_m: fl
     """The photo against the scan rendered at its pose through `lidar_from_model`: matches whose
     positions differ by less than `window_px` between photo and render, then the photo's own PnP."""
     pose = cam_from_lidar(photo.cam_from_model, lidar_from_model)
-    view = render_scan(xyz, rgb, photo.camera, pose, spacing_m)
-    covered = view.covered
-    render_mask = np.isfinite(view.depth_m).astype(np.uint8) * 255
-    keypoints, descriptors = sift(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY), mask=render_mask)
+    if photo.render is None or render_shift_px(photo.camera, photo.render, pose) > REUSE_RENDER_PX:
+        photo.render = render_features(photo.camera, xyz, rgb, spacing_m, pose)
+    keypoints, descriptors, covered = photo.render.keypoints, photo.render.descriptors, photo.render.covered
     if np.isfinite(window_px):
         pairs = match_near(photo.keypoints, photo.descriptors, keypoints, descriptors, window_px)
     else:
@@ -170,13 +186,43 @@ def photo_evidence(photo: Photo, xyz: np.ndarray, rgb: np.ndarray, spacing_m: fl
         return empty
     xy_photo, xy_render = photo.keypoints[pairs[:, 0]], keypoints[pairs[:, 1]]
     near = np.linalg.norm(xy_photo - xy_render, axis=1) <= window_px
-    points3D, lifted = view.points_at(xy_render[near])
-    points2D = xy_photo[near][lifted]
+    points3D = photo.render.points3D[pairs[near, 1]]
+    lifted = np.isfinite(points3D).all(axis=1)
+    points3D, points2D = points3D[lifted], xy_photo[near][lifted]
     cam_pose, inliers = pose_from_correspondences(points2D, points3D, photo.camera, max_error_px, min_inliers)
     if cam_pose is None:
         return PhotoEvidence(photo.name, np.zeros((0, 2)), np.zeros((0, 3)), int(near.sum()), 0, None, covered)
     return PhotoEvidence(photo.name, points2D[inliers], points3D[inliers], int(near.sum()), int(inliers.sum()),
                          cam_pose, covered)
+
+
+def render_features(camera: CameraModel, xyz: np.ndarray, rgb: np.ndarray, spacing_m: float,
+                    cam_from_lidar: np.ndarray) -> RenderedFeatures:
+    view = render_scan(xyz, rgb, camera, cam_from_lidar, spacing_m)
+    render_mask = np.isfinite(view.depth_m).astype(np.uint8) * 255
+    keypoints, descriptors = sift(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY), mask=render_mask)
+    points3D = np.full((len(keypoints), 3), np.nan)
+    if len(keypoints):
+        lifted_xyz, lifted = view.points_at(keypoints)
+        points3D[lifted] = lifted_xyz
+    return RenderedFeatures(np.asarray(cam_from_lidar, float)[:3], keypoints, descriptors, points3D, view.covered)
+
+
+def render_shift_px(camera: CameraModel, rendered: RenderedFeatures, cam_from_lidar: np.ndarray) -> float:
+    """How far a render's points (up to 500 of them) move in the image from where it was rendered
+    to `cam_from_lidar` (image_shift_px)."""
+    points = rendered.points3D[np.isfinite(rendered.points3D).all(axis=1)][:500]
+    return image_shift_px(camera, rendered.cam_from_lidar, cam_from_lidar, points)
+
+
+def image_shift_px(camera: CameraModel, before: np.ndarray, after: np.ndarray, points3D: np.ndarray) -> float:
+    """The largest move in the image of `points3D` from one pose to another (inf where none is in
+    front of both)."""
+    ahead = [points3D @ pose[:3, :3].T + pose[:3, 3] for pose in (np.asarray(before), np.asarray(after))]
+    front = (ahead[0][:, 2] > 1e-6) & (ahead[1][:, 2] > 1e-6)
+    if not front.any():
+        return np.inf
+    return float(np.linalg.norm(camera.project(ahead[1][front]) - camera.project(ahead[0][front]), axis=1).max())
 
 
 def _normalized(photo: Photo, points2D: np.ndarray) -> np.ndarray:
