@@ -117,6 +117,9 @@ def test_manual_matrix_from_a_meshlab_project(tmp_path):
         read_manual_matrix(tmp_path / "short.txt")
 
 
+# 75-100 s: the quick suite's budget; the global search runs there on real data (test_real_rgbd:
+# the ICL-NUIM room is registered by it, 1 cm / 0.2 deg from each frame's depth, and its fallback)
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [7])
 def test_global_registration_recovers_a_random_similarity(synth_small, synth_small_registered, seed, capsys):
     """The model moved by a random similarity (any rotation, scale 0.2-5, tens of metres), as
