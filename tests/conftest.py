@@ -18,6 +18,17 @@ def synth_small(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def synth_small_no_gps(tmp_path_factory):
+    """The same `small` scene without any position (`rdc synth --no-gps`), for the session; copy it
+    to change it."""
+    from rdc.synth.generate import generate
+
+    out = tmp_path_factory.mktemp("synth_small_no_gps")
+    generate(out, preset="small", seed=3, gps=False)
+    return out
+
+
 @pytest.fixture
 def shared_data():
     if not SHARED_DATA.is_dir():

@@ -26,6 +26,7 @@ def scene_copy(synth_small_rendered, synth_small, tmp_path_factory):
     return target
 
 
+@pytest.mark.slow  # 55-70 s: the quick suite's budget (localization itself: test_localization)
 def test_a_video_added_later_is_localized_and_rendered_without_redoing_the_sfm(scene_copy, capsys):
     videos = scene_copy / "input" / "Videos"
     shutil.copy(videos / "flight_pass.mp4", videos / "flight_again.mp4")
@@ -112,13 +113,13 @@ def test_demo_meets_the_ground_truth_thresholds(tmp_path):
 
 
 @pytest.mark.slow
-def test_without_gps_the_global_registration_leads_to_ground_truth_as_good(tmp_path, capsys):
+def test_without_gps_the_global_registration_leads_to_ground_truth_as_good(synth_small_no_gps, tmp_path, capsys):
     """`rdc synth --no-gps`: no position anywhere, the scan in a random similarity of the scene."""
     from rdc.eval.truth import compare_depth
     from rdc.geometry.sim3 import Sim3
-    from rdc.synth.generate import generate
 
-    generate(tmp_path, preset="small", seed=3, gps=False)
+    tmp_path = tmp_path / "scene"
+    shutil.copytree(synth_small_no_gps, tmp_path)
     Pipeline(load_config(tmp_path / "scene.yaml")).run()
     report = json.loads((tmp_path / "workspace" / "registration" / "report.json").read_text())
     assert report["method"] == "global + refinement" and report["verdict"]["status"] == "strong"

@@ -52,7 +52,7 @@ def test_a_camera_seeing_only_fixed_scan_points_lands_on_its_true_pose():
     xyz, truth = _scene(images=2)
     evidence = {n: _evidence(p, xyz, rng, 0.0, np.arange(200)) for n, p in truth.items()}
     starts = {n: _perturbed(p, rng) for n, p in truth.items()}
-    adjusted, _ = ja.adjust({n: CAMERA for n in truth}, starts, evidence, [], np.zeros((0, 3)))
+    adjusted = ja.adjust({n: CAMERA for n in truth}, starts, evidence, [], np.zeros((0, 3)))
     for name, pose in truth.items():
         assert np.linalg.norm(camera_center(adjusted[name]) - camera_center(pose)) < 1e-6
         assert rotation_angle_deg(adjusted[name][:, :3], pose[:, :3]) < 1e-5
@@ -118,13 +118,17 @@ def test_tracks_between_the_images_beat_each_image_posed_alone_on_noisy_scan_cor
     evidence = {n: _evidence(truth[n], xyz, rng, 1.5, rng.choice(400, 100, replace=False)) for n in names}
     alone = {}
     for name in names:
-        pose, inliers = its.pose_from_correspondences(evidence[name].fit2D, evidence[name].fit3D, CAMERA, 8.0, 10)
+        pose, _ = its.pose_from_correspondences(evidence[name].fit2D, evidence[name].fit3D, CAMERA, 8.0, 10)
         alone[name] = np.asarray(pose)
     tracks = [[(n, _project(truth[n], xyz[[k]])[0] + rng.normal(0, 0.3, 2)) for n in names] for k in range(400, 800)]
     points, tracks = ja.triangulate(tracks, {n: CAMERA for n in names}, alone)
-    adjusted, _ = ja.adjust({n: CAMERA for n in names}, alone, evidence, tracks, points)
-    off = lambda poses: np.array([np.linalg.norm(camera_center(poses[n]) - camera_center(truth[n])) for n in names])  # noqa: E731
-    turn = lambda poses: np.array([rotation_angle_deg(poses[n][:, :3], truth[n][:, :3]) for n in names])  # noqa: E731
+    adjusted = ja.adjust({n: CAMERA for n in names}, alone, evidence, tracks, points)
+    def off(poses):
+        return np.array([np.linalg.norm(camera_center(poses[n]) - camera_center(truth[n])) for n in names])
+
+    def turn(poses):
+        return np.array([rotation_angle_deg(poses[n][:, :3], truth[n][:, :3]) for n in names])
+
     print(f"\ncentres alone {1000 * np.median(off(alone)):.1f} mm, together {1000 * np.median(off(adjusted)):.1f} mm")
     assert np.median(off(adjusted)) < 0.6 * np.median(off(alone)) and off(adjusted).max() < off(alone).max()
     assert np.median(turn(adjusted)) < np.median(turn(alone))

@@ -261,7 +261,8 @@ def test_a_failed_global_search_falls_back_on_photos_posed_from_where_the_scanne
     copy = tmp_path / "scene"
     shutil.copytree(root, copy, copy_function=os.link, ignore=shutil.ignore_patterns("logs", ".resume"))
     config = yaml.safe_load((copy / "scene.yaml").read_text())
-    config.setdefault("register_lidar", {})["global_scale_factors"] = [50.0]
+    # three hypotheses are as many as twelve to fail with (and a quarter of the time)
+    config.setdefault("register_lidar", {}).update(global_scale_factors=[50.0], global_hypotheses=3)
     (copy / "scene.yaml").write_text(yaml.safe_dump(config))
     result = subprocess.run([sys.executable, "-m", "rdc.cli", "run", "--config", str(copy / "scene.yaml"),
                              "--only", "register_lidar"], capture_output=True, text=True, cwd=copy)

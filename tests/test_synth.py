@@ -135,23 +135,22 @@ def test_no_two_faces_share_a_texture(synth_small):
             assert np.abs(small[i] - small[j]).mean() > 0.01
 
 
-def test_no_gps_scene_has_no_position_and_a_random_similarity_scan(tmp_path):
+def test_no_gps_scene_has_no_position_and_a_random_similarity_scan(synth_small_no_gps):
     from rdc.io.exif import read_exif
-    from rdc.synth.generate import generate
 
-    generate(tmp_path, preset="small", seed=5, gps=False)
-    for csv in (tmp_path / "input" / "Videos").glob("*_metadata.csv"):
+    scene = synth_small_no_gps
+    for csv in (scene / "input" / "Videos").glob("*_metadata.csv"):
         assert set(pd.read_csv(csv).columns) == {"frame", "time_us"}
-    photo = next((tmp_path / "input" / "Pictures" / "dslr").glob("*.jpg"))
+    photo = next((scene / "input" / "Pictures" / "dslr").glob("*.jpg"))
     assert "latitude" not in read_exif(photo)
-    lidar_from_scene = np.loadtxt(tmp_path / "truth" / "lidar_from_scene.txt")
+    lidar_from_scene = np.loadtxt(scene / "truth" / "lidar_from_scene.txt")
     scale = np.cbrt(np.linalg.det(lidar_from_scene[:3, :3]))
     rotation = lidar_from_scene[:3, :3] / scale
     assert 0.2 <= scale <= 5 and np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-12)
-    las = laspy.read(tmp_path / "input" / "Lidar" / "scan.las")
+    las = laspy.read(scene / "input" / "Lidar" / "scan.las")
     scanned = np.stack([las.x, las.y, las.z], 1)
     in_scene = (scanned - lidar_from_scene[:3, 3]) @ rotation / scale
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(tmp_path / "truth" / "mesh.ply"))))
-    distance = scene.compute_distance(o3d.core.Tensor(in_scene[::50].astype(np.float32))).numpy()
+    mesh = o3d.t.geometry.RaycastingScene()
+    mesh.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(scene / "truth" / "mesh.ply"))))
+    distance = mesh.compute_distance(o3d.core.Tensor(in_scene[::50].astype(np.float32))).numpy()
     assert np.quantile(distance, 0.99) < 0.03 / min(scale, 1)  # the 5 mm noise, scaled back

@@ -64,15 +64,11 @@ def run_pipeline(config_path: Path):
 
 
 @pytest.fixture(scope="module")
-def photos_only(tmp_path_factory):
+def photos_only(synth_small_no_gps, tmp_path_factory):
     """(scene folder, log records of its first full run, without any metric reference). The tests
     below rerun it with other configs in file order: those reading the first run's output come first."""
-    from rdc.synth.generate import generate
-
-    scene = tmp_path_factory.mktemp("photos_only")
-    generate(scene, preset="small", seed=3, gps=False)
-    shutil.rmtree(scene / "input" / "Videos")
-    shutil.rmtree(scene / "input" / "Lidar")
+    scene = tmp_path_factory.mktemp("photos_only") / "scene"
+    shutil.copytree(synth_small_no_gps, scene, ignore=shutil.ignore_patterns("Videos", "Lidar"))  # photos only
     config = yaml.safe_load((scene / "scene.yaml").read_text())
     (scene / "scene.yaml").write_text(yaml.safe_dump({**config, "lidar": "none"}, sort_keys=False))
     return scene, run_pipeline(scene / "scene.yaml")

@@ -236,7 +236,7 @@ def adjust_jointly(images: list[ImagePose], database_path, threshold_px: float) 
     tracks = [[(n, xy * scale[n]) for n, xy in track]
               for track in joint_adjustment.tracks_from_database(database_path, names)]
     points, tracks = joint_adjustment.triangulate(tracks, cameras, poses)
-    adjusted, _ = joint_adjustment.adjust(cameras, poses, {n: posed[n].evidence for n in names}, tracks, points)
+    adjusted = joint_adjustment.adjust(cameras, poses, {n: posed[n].evidence for n in names}, tracks, points)
     for name in names:
         _take_if_as_good(posed[name], adjusted[name], threshold_px)
     taken = [posed[n] for n in names if posed[n].adjusted]
@@ -254,9 +254,10 @@ def _take_if_as_good(image: ImagePose, adjusted: np.ndarray, threshold_px: float
     agree_before, agree_after = float((before <= threshold_px).mean()), float((after <= threshold_px).mean())
     median_before = _median(before[before <= threshold_px])
     median_after = _median(after[after <= threshold_px])
+    pose = np.asarray(image.cam_from_lidar, float)
     image.unadjusted_error_px = median_before
-    image.adjustment_moved_m = float(np.linalg.norm(camera_center(adjusted) - camera_center(np.asarray(image.cam_from_lidar))))
-    image.adjustment_moved_deg = rotation_angle_deg(adjusted[:, :3], np.asarray(image.cam_from_lidar)[:, :3])
+    image.adjustment_moved_m = float(np.linalg.norm(camera_center(adjusted) - camera_center(pose)))
+    image.adjustment_moved_deg = rotation_angle_deg(adjusted[:, :3], pose[:, :3])
     worse = (median_after is None or agree_after < agree_before - 0.05
              or (median_before is not None and median_after > median_before + 0.5))
     image.adjusted = not worse

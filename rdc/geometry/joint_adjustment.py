@@ -163,48 +163,23 @@ def _reprojection_errors(observations, points: np.ndarray, cameras: dict, poses:
     return errors
 
 
-def adjust(cameras: dict, poses: dict, evidence: dict, tracks: list, points: np.ndarray) -> tuple[dict, np.ndarray]:
-    """({name: cam_from_lidar 3x4}, the tracks' points (T, 3)) after one bundle adjustment of the images' poses and the tracks'
+def adjust(cameras: dict, poses: dict, evidence: dict, tracks: list, points: np.ndarray) -> dict:
+    """{name: cam_from_lidar 3x4} after one bundle adjustment of the images' poses and the tracks'
     points, the scan's correspondences (`evidence[name].fit2D/fit3D`) fixed; intrinsics fixed.
     `cameras`, `poses`, `tracks` ([(name, xy)] at the images' matching size) as triangulate's."""
     names = sorted(poses)
     reconstruction, config = pycolmap.Reconstruction(), pycolmap.BundleAdjustmentConfig()
-    camera_ids: dict[CameraModel, int] = {}
-    rows: dict[str, list[np.ndarray]] = {name: [] for name in names}
-    for index, track in enumerate(tracks):
-        for name, xy in track:
-            rows[name].append(np.asarray(xy, float))
-    track_rows = {name: len(rows[name]) for name in names}
-    scan_xyz, scan_obs = [], []
-    for name in names:
-        rows[name].extend(np.asarray(evidence[name].fit2D, float))
-        scan_xyz.append(np.asarray(evidence[name].fit3D, float))
-        scan_obs.extend((name, track_rows[name] + k) for k in range(len(evidence[name].fit3D)))
-    image_ids = {}
-    for image_id, name in enumerate(names, start=1):
-        camera = cameras[name]
-        if camera not in camera_ids:
-            colmap_camera = camera.to_pycolmap()
-            colmap_camera.camera_id = len(camera_ids) + 1
-            reconstruction.add_camera_with_trivial_rig(colmap_camera)
-            camera_ids[camera] = colmap_camera.camera_id
-            config.set_constant_cam_intrinsics(colmap_camera.camera_id)
-        keypoints = np.array(rows[name], float).reshape(-1, 2)
-        image = pycolmap.Image(name=name, keypoints=keypoints, camera_id=camera_ids[camera], image_id=image_id)
-        reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(poses[name], float)[:3]))
-        config.add_image(image_id)
-        image_ids[name] = image_id
-    counters, track_ids = {name: 0 for name in names}, []
+    keypoints, scan_rows, scan_xyz = _keypoints(names, tracks, evidence)
+    image_ids = _add_images(reconstruction, config, names, cameras, poses, keypoints)
+    counters = {name: 0 for name in names}
     for point, track in zip(points, tracks):
         colmap_track = pycolmap.Track()
         for name, _ in track:
             colmap_track.add_element(image_ids[name], counters[name])
             counters[name] += 1
-        track_ids.append(reconstruction.add_point3D(np.asarray(point, float), colmap_track))
-        config.add_variable_point(track_ids[-1])
-    scan_xyz = np.concatenate(scan_xyz) if scan_xyz else np.zeros((0, 3))
+        config.add_variable_point(reconstruction.add_point3D(np.asarray(point, float), colmap_track))
     witness = _witness(reconstruction, config, scan_xyz)
-    for k, ((name, row), xyz) in enumerate(zip(scan_obs, scan_xyz)):
+    for k, ((name, row), xyz) in enumerate(zip(scan_rows, scan_xyz)):
         colmap_track = pycolmap.Track()
         colmap_track.add_element(image_ids[name], row)
         colmap_track.add_element(witness, k)
@@ -216,9 +191,42 @@ def adjust(cameras: dict, poses: dict, evidence: dict, tracks: list, points: np.
     options.ceres.loss_function_scale = LOSS_SCALE_PX
     options.ceres.solver_options.num_threads = 1  # the same poses every run (see rdc.geometry.refine)
     pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve()
-    adjusted_points = np.array([reconstruction.point3D(point_id).xyz for point_id in track_ids]).reshape(-1, 3)
-    return ({name: np.asarray(reconstruction.image(image_ids[name]).cam_from_world().matrix()) for name in names},
-            adjusted_points)
+    return {name: np.asarray(reconstruction.image(image_ids[name]).cam_from_world().matrix()) for name in names}
+
+
+def _keypoints(names: list, tracks: list, evidence: dict) -> tuple[dict, list, np.ndarray]:
+    """({name: (K, 2) keypoints: its track observations in track order, then its scan
+    correspondences}, [(name, keypoint row)] of each scan correspondence, their scan points)."""
+    rows: dict[str, list] = {name: [] for name in names}
+    for track in tracks:
+        for name, xy in track:
+            rows[name].append(np.asarray(xy, float))
+    scan_rows, scan_xyz = [], []
+    for name in names:
+        scan_rows.extend((name, len(rows[name]) + k) for k in range(len(evidence[name].fit3D)))
+        rows[name].extend(np.asarray(evidence[name].fit2D, float))
+        scan_xyz.append(np.asarray(evidence[name].fit3D, float).reshape(-1, 3))
+    keypoints = {name: np.array(rows[name], float).reshape(-1, 2) for name in names}
+    return keypoints, scan_rows, np.concatenate(scan_xyz) if scan_xyz else np.zeros((0, 3))
+
+
+def _add_images(reconstruction, config, names: list, cameras: dict, poses: dict, keypoints: dict) -> dict:
+    """{name: image id}: each image with its keypoints at its pose, its camera's intrinsics fixed."""
+    camera_ids: dict[CameraModel, int] = {}
+    image_ids = {}
+    for image_id, name in enumerate(names, start=1):
+        camera = cameras[name]
+        if camera not in camera_ids:
+            colmap_camera = camera.to_pycolmap()
+            colmap_camera.camera_id = len(camera_ids) + 1
+            reconstruction.add_camera_with_trivial_rig(colmap_camera)
+            camera_ids[camera] = colmap_camera.camera_id
+            config.set_constant_cam_intrinsics(colmap_camera.camera_id)
+        image = pycolmap.Image(name=name, keypoints=keypoints[name], camera_id=camera_ids[camera], image_id=image_id)
+        reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(poses[name], float)[:3]))
+        config.add_image(image_id)
+        image_ids[name] = image_id
+    return image_ids
 
 
 def _witness(reconstruction: pycolmap.Reconstruction, config: pycolmap.BundleAdjustmentConfig,
@@ -234,7 +242,8 @@ def _witness(reconstruction: pycolmap.Reconstruction, config: pycolmap.BundleAdj
     pose = np.c_[np.eye(3), np.array([0.0, 0.0, far]) - centre]
     in_camera = xyz @ pose[:, :3].T + pose[:, 3]
     keypoints = in_camera[:, :2] / in_camera[:, 2:]
-    image = pycolmap.Image(name="witness", keypoints=keypoints.reshape(-1, 2), camera_id=WITNESS_ID, image_id=WITNESS_ID)
+    image = pycolmap.Image(name="witness", keypoints=keypoints.reshape(-1, 2), camera_id=WITNESS_ID,
+                           image_id=WITNESS_ID)
     reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pose))
     config.add_image(WITNESS_ID)
     config.set_constant_rig_from_world_pose(reconstruction.image(WITNESS_ID).frame_id)

@@ -9,7 +9,9 @@ enough, and the photos' own correspondences with the rendered scan; the ICP's re
 confirm it, else theirs. Verdict: each checked photo against the similarity fitted on the others.
 Then each image (photos and the videos' SfM frames) is posed against the scan rendered at its pose
 through the similarity (rdc.geometry.image_poses), and confirmed or not by correspondences it was
-not fitted on; a weak similarity stops the run (accept_weak) unless enough images confirm on their own.
+not fitted on; the confirmed images are then adjusted together with the SfM's feature tracks between
+them (rdc.geometry.joint_adjustment) unless the ICP placed the model; a weak similarity stops the run
+(accept_weak) unless enough images confirm on their own.
 
 Writes `registration/`: lidar_from_model.txt (4x4), image_poses.json (per image: cam_from_lidar and
 its evidence), reconstruction.ply (model points, model frame), reconstruction_in_lidar.ply,
