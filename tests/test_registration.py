@@ -69,8 +69,10 @@ def _workspace_copy(config: dict, tmp_path: Path) -> dict:
 
 
 def _with_manual(config, matrix_path, refine=False):
-    # these tests are about the similarity from a manual matrix: no per-image poses (tested elsewhere)
-    section = dict(config["register_lidar"], manual_matrix=str(matrix_path), refine=refine, image_poses=False)
+    # these tests are about the similarity from a manual matrix: no per-image poses (tested elsewhere),
+    # and 12 photos judge it (30 by default: the quick suite's budget)
+    section = dict(config["register_lidar"], manual_matrix=str(matrix_path), refine=refine, image_poses=False,
+                   verify_photos=12)
     return dict(config, register_lidar=section)
 
 
