@@ -189,7 +189,7 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
         with capsys.disabled():
             print(f"icl-nuim frame {frame} moved, then adjusted with the others ({report['tracks']} tracks): "
                   f"{joint_mm:.1f} mm, {joint_angle:.3f} deg ({posed.adjustment})")
-        assert posed.adjusted and joint_mm < center_mm and joint_angle < angle  # measured 5.2 / 4.6 mm, 0.13 / 0.12 deg
+        assert posed.adjusted and joint_mm < center_mm and joint_angle < angle  # measured 5.7 / 5.3 mm, 0.14 deg
 
 
 def _camera(model, images: dict, name: str):

@@ -80,8 +80,8 @@ def test_the_poses_against_the_motion_capture(tum_run, capsys):
         with capsys.disabled():
             print(f"\ntum frame {frame}: {centres[-1]:.1f} mm, {angles[-1]:.3f} deg from the motion capture after one "
                   f"similarity ({raw_mm:.1f} mm, {raw_deg:.3f} deg before)")
-    # measured, adjusted together: 0.7-14.2 mm (median 4.1), 0.07-0.80 deg (median 0.23), 6 of 9 within
-    # 1 cm and 0.3 deg (posed alone: median 5.5 mm, 0.22 deg, max 14.3 mm, 0.85 deg); the issue asks
+    # measured, adjusted together: 0.8-13.4 mm (median 4.8), 0.06-0.77 deg (median 0.21), 7 of 9 within
+    # 1 cm and 0.3 deg (posed alone: median 6.1 mm, 0.23 deg, max 14.1 mm, 0.84 deg); the issue asks
     # 1 cm / 0.3 deg each, where the camera turns 0.3-0.44 deg and moves 3-5 mm in 10 ms
     assert np.median(centres) < 10 and np.median(angles) < 0.4
     assert max(centres) < 25 and max(angles) < 1.2
