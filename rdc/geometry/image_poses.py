@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 
-import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -23,7 +22,7 @@ from rdc.geometry import image_to_scan as its
 from rdc.geometry import joint_adjustment
 from rdc.geometry.joint_adjustment import Evidence
 from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_angle_deg
-from rdc.geometry.scan_view import ScanView, render_scan
+from rdc.geometry.scan_view import ScanView
 
 HELD_OUT_EVERY = 5  # one correspondence in five is never fitted
 
@@ -86,18 +85,9 @@ def lift_to_surface(view: ScanView, xyz: np.ndarray, pixels: np.ndarray, half_px
     return (points[ok] - translation) @ rotation, ok
 
 
-def render_features(photo: its.Photo, scan: tuple, cam_from_lidar: np.ndarray) -> tuple:
-    """(view, keypoints, descriptors): the scan rendered at `cam_from_lidar` and its features."""
-    xyz, rgb, spacing_m = scan
-    view = render_scan(xyz, rgb, photo.camera, cam_from_lidar, spacing_m)
-    mask = np.isfinite(view.depth_m).astype(np.uint8) * 255
-    keypoints, descriptors = its.sift(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY), mask=mask)
-    return view, keypoints, descriptors
-
-
 def correspondences(photo: its.Photo, scan: tuple, rendered: tuple, window_px: float):
     """(points2D (M, 2) of the photo, points3D (M, 3) of the scan) from a render's features
-    (render_features), matched with the photo's within `window_px`."""
+    (its.render_and_sift), matched with the photo's within `window_px`."""
     view, keypoints, descriptors = rendered
     pairs = its.match_near(photo.keypoints, photo.descriptors, keypoints, descriptors, window_px)
     if not len(pairs):
@@ -115,14 +105,6 @@ def lift_window_px(view: ScanView, camera, spacing_m: float) -> int:
     return int(np.clip(np.ceil(0.5 * focal * spacing_m / depth), 1, 4)) + 1
 
 
-def _errors(photo: its.Photo, cam_from_lidar: np.ndarray, points2D: np.ndarray, points3D: np.ndarray) -> np.ndarray:
-    points_cam = points3D @ cam_from_lidar[:, :3].T + cam_from_lidar[:, 3]
-    errors = np.full(len(points_cam), np.inf)
-    front = points_cam[:, 2] > 1e-6
-    errors[front] = np.linalg.norm(photo.camera.project(points_cam[front]) - points2D[front], axis=1)
-    return errors
-
-
 def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
                windows: tuple[float, ...] = (16.0, 8.0), start_is_fitted: bool = False) -> ImagePose:
     """One image against the scan, from `start` (its cam_from_lidar through the similarity, or a
@@ -131,7 +113,7 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
     rendered, rendered_at = None, None
     for window in windows:
         if rendered is None or its.image_shift_px(photo.camera, rendered_at, pose, inlier3D) > its.REUSE_RENDER_PX:
-            rendered, rendered_at = render_features(photo, scan, pose), pose
+            rendered, rendered_at = its.render_and_sift(photo.camera, *scan, pose), pose
         points2D, points3D = correspondences(photo, scan, rendered, window)
         fit = np.arange(len(points2D)) % HELD_OUT_EVERY != 0
         fitted, inliers = its.pose_from_correspondences(points2D[fit], points3D[fit], photo.camera,
@@ -147,8 +129,8 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
         return not_posed(photo.name, f"{held.sum()} held-out correspondences (need {options['min_held_out']})",
                          len(points2D), status="no evidence")
     threshold = options["pnp_max_error_px"]
-    fitted_errors = _errors(photo, pose, points2D[held], points3D[held])
-    start_errors = _errors(photo, start, points2D[held], points3D[held])
+    fitted_errors = its.reprojection_px(photo.camera, pose, points2D[held], points3D[held])
+    start_errors = its.reprojection_px(photo.camera, np.asarray(start, float), points2D[held], points3D[held])
     fit_share = fit_inliers / max(int((~held).sum()), 1)
     significance = move_significance(photo.camera, pose, np.asarray(start, float)[:3], inlier2D, inlier3D)
     from_scan = start_is_fitted or (clearly_better(fitted_errors, start_errors, threshold)
@@ -249,12 +231,11 @@ def adjust_jointly(images: list[ImagePose], database_path, threshold_px: float) 
 
 
 def _take_if_as_good(image: ImagePose, adjusted: np.ndarray, threshold_px: float) -> None:
-    before = joint_adjustment.held_out_errors(image.evidence, np.asarray(image.cam_from_lidar, float))
-    after = joint_adjustment.held_out_errors(image.evidence, adjusted)
+    pose = np.asarray(image.cam_from_lidar, float)
+    before, after = (joint_adjustment.held_out_errors(image.evidence, p) for p in (pose, adjusted))
     agree_before, agree_after = float((before <= threshold_px).mean()), float((after <= threshold_px).mean())
     median_before = _median(before[before <= threshold_px])
     median_after = _median(after[after <= threshold_px])
-    pose = np.asarray(image.cam_from_lidar, float)
     image.unadjusted_error_px = median_before
     image.adjustment_moved_m = float(np.linalg.norm(camera_center(adjusted) - camera_center(pose)))
     image.adjustment_moved_deg = rotation_angle_deg(adjusted[:, :3], pose[:, :3])

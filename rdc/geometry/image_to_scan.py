@@ -196,11 +196,19 @@ def photo_evidence(photo: Photo, xyz: np.ndarray, rgb: np.ndarray, spacing_m: fl
                          cam_pose, covered)
 
 
-def render_features(camera: CameraModel, xyz: np.ndarray, rgb: np.ndarray, spacing_m: float,
-                    cam_from_lidar: np.ndarray) -> RenderedFeatures:
+def render_and_sift(camera: CameraModel, xyz: np.ndarray, rgb: np.ndarray, spacing_m: float,
+                    cam_from_lidar: np.ndarray) -> tuple:
+    """(view, keypoints, descriptors): the scan rendered at `cam_from_lidar` and its features where
+    the scan covers it."""
     view = render_scan(xyz, rgb, camera, cam_from_lidar, spacing_m)
     render_mask = np.isfinite(view.depth_m).astype(np.uint8) * 255
     keypoints, descriptors = sift(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY), mask=render_mask)
+    return view, keypoints, descriptors
+
+
+def render_features(camera: CameraModel, xyz: np.ndarray, rgb: np.ndarray, spacing_m: float,
+                    cam_from_lidar: np.ndarray) -> RenderedFeatures:
+    view, keypoints, descriptors = render_and_sift(camera, xyz, rgb, spacing_m, cam_from_lidar)
     points3D = np.full((len(keypoints), 3), np.nan)
     if len(keypoints):
         lifted_xyz, lifted = view.points_at(keypoints)
@@ -265,10 +273,17 @@ def reprojection_errors(photo: Photo, evidence: PhotoEvidence, lidar_from_model:
     if not evidence.inliers:
         return np.zeros(0)
     pose = cam_from_lidar(photo.cam_from_model, lidar_from_model)
-    points_cam = evidence.points3D @ pose[:, :3].T + pose[:, 3]
-    front = points_cam[:, 2] > 1e-6
+    return reprojection_px(photo.camera, pose, evidence.points2D, evidence.points3D)
+
+
+def reprojection_px(camera: CameraModel, cam_from_lidar: np.ndarray, points2D: np.ndarray,
+                    points3D: np.ndarray) -> np.ndarray:
+    """Each point's distance (px) from where the pose projects its scan point (inf behind the
+    camera or where the point is not finite)."""
+    points_cam = np.asarray(points3D) @ cam_from_lidar[:3, :3].T + cam_from_lidar[:3, 3]
+    front = points_cam[:, 2] > 1e-6  # False for NaN
     errors = np.full(len(points_cam), np.inf)
-    errors[front] = np.linalg.norm(photo.camera.project(points_cam[front]) - evidence.points2D[front], axis=1)
+    errors[front] = np.linalg.norm(camera.project(points_cam[front]) - np.asarray(points2D)[front], axis=1)
     return errors
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import pycolmap
 
 from rdc.geometry.camera import CameraModel
+from rdc.geometry.image_to_scan import reprojection_px
 
 LOSS_SCALE_PX = 3.0
 MAX_TRACK_ERROR_PX = 3.0  # a triangulated track's observations kept within this of its point
@@ -133,12 +134,16 @@ def _nearest_to_rays(centres, rays, owner, active, count) -> np.ndarray:
     return points
 
 
-def _rays(observations, cameras: dict, poses: dict) -> tuple[np.ndarray, np.ndarray]:
-    centres, rays = np.zeros((len(observations), 3)), np.zeros((len(observations), 3))
+def _rows_by_name(observations) -> dict[str, np.ndarray]:
     by_name: dict[str, list[int]] = {}
     for k, (name, _) in enumerate(observations):
         by_name.setdefault(name, []).append(k)
-    for name, rows in by_name.items():
+    return {name: np.array(rows) for name, rows in by_name.items()}
+
+
+def _rays(observations, cameras: dict, poses: dict) -> tuple[np.ndarray, np.ndarray]:
+    centres, rays = np.zeros((len(observations), 3)), np.zeros((len(observations), 3))
+    for name, rows in _rows_by_name(observations).items():
         pose = poses[name]
         xy = np.array([observations[r][1] for r in rows], float)
         normalized = np.asarray(cameras[name].to_pycolmap().cam_from_img(xy))
@@ -150,16 +155,9 @@ def _rays(observations, cameras: dict, poses: dict) -> tuple[np.ndarray, np.ndar
 
 def _reprojection_errors(observations, points: np.ndarray, cameras: dict, poses: dict) -> np.ndarray:
     errors = np.full(len(observations), np.inf)
-    by_name: dict[str, list[int]] = {}
-    for k, (name, _) in enumerate(observations):
-        by_name.setdefault(name, []).append(k)
-    for name, rows in by_name.items():
-        rows = np.array(rows)
+    for name, rows in _rows_by_name(observations).items():
         xy = np.array([observations[r][1] for r in rows], float)
-        in_camera = points[rows] @ poses[name][:, :3].T + poses[name][:, 3]
-        front = np.isfinite(in_camera).all(axis=1) & (in_camera[:, 2] > 1e-6)
-        if front.any():
-            errors[rows[front]] = np.linalg.norm(cameras[name].project(in_camera[front]) - xy[front], axis=1)
+        errors[rows] = reprojection_px(cameras[name], poses[name], xy, points[rows])
     return errors
 
 
@@ -252,8 +250,4 @@ def _witness(reconstruction: pycolmap.Reconstruction, config: pycolmap.BundleAdj
 
 def held_out_errors(evidence: Evidence, cam_from_lidar: np.ndarray) -> np.ndarray:
     """Each held-out correspondence's reprojection error (px) under a pose (inf behind the camera)."""
-    in_camera = evidence.held3D @ cam_from_lidar[:, :3].T + cam_from_lidar[:, 3]
-    errors = np.full(len(in_camera), np.inf)
-    front = in_camera[:, 2] > 1e-6
-    errors[front] = np.linalg.norm(evidence.camera.project(in_camera[front]) - evidence.held2D[front], axis=1)
-    return errors
+    return reprojection_px(evidence.camera, cam_from_lidar, evidence.held2D, evidence.held3D)

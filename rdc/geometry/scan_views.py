@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from rdc.geometry import image_poses
@@ -20,7 +19,6 @@ from rdc.geometry import image_to_scan as its
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.image_poses import lift_to_surface, lift_window_px
 from rdc.geometry.poses import cam_from_world_matrix
-from rdc.geometry.scan_view import render_scan
 
 VIEWPOINT_CELL = 0.05  # scanner positions closer than this share of the scan's extent are one viewpoint
 MAX_POSITIONS = 24  # scanner positions kept as viewpoints (farthest-point sampled)
@@ -111,9 +109,7 @@ def looking_along(position: np.ndarray, direction: np.ndarray) -> np.ndarray:
 def render_view(scan: tuple, camera: CameraModel, cam_from_lidar: np.ndarray, source: str) -> CandidateView:
     """The scan rendered at a candidate pose, its features and their points on the scan's surface."""
     xyz, rgb, spacing_m = scan
-    view = render_scan(xyz, rgb, camera, cam_from_lidar, spacing_m)
-    mask = np.isfinite(view.depth_m).astype(np.uint8) * 255
-    keypoints, descriptors = its.sift(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY), mask=mask)
+    view, keypoints, descriptors = its.render_and_sift(camera, xyz, rgb, spacing_m, cam_from_lidar)
     points3D = np.full((len(keypoints), 3), np.nan)
     if len(keypoints):
         lifted_xyz, lifted = lift_to_surface(view, xyz, keypoints, lift_window_px(view, camera, spacing_m))
