@@ -152,30 +152,43 @@ def _run_occlusion_mesh(scene: Path, folder: Path) -> dict:
     section = {key: option.default for key, option in SCHEMA["occlusion_mesh"].items()}
     summary = json.loads((folder / "workspace" / "lidar" / "summary.json").read_text())
     resolution = max(2 * summary["median_spacing_m"], 0.005)  # the step's default mesh_resolution_m
-    start = time.perf_counter()
+    start = stage = time.perf_counter()
+    stages = {}
+
+    def lap(name: str) -> None:  # each stage's seconds: where the time goes
+        nonlocal stage
+        stages[f"{name}_s"] = time.perf_counter() - stage
+        stage = time.perf_counter()
+
     cloud = _cloud(folder)
     offset = _local_offset(scene, folder)
     sfm = _views(scene, offset, 400)  # as many cameras as the preset's SfM (sample_frames.total_frames)
     views = [(i, view[2], view[3], -view[3][:, :3].T @ view[3][:, 3], view[1]) for i, view in enumerate(sfm)]
     centers = np.array([view[3] for view in views])
     focal = np.array([np.diag(view[1].calibration_matrix())[:2].max() for view in views])
+    lap("read")
     keep = footprint_subsample_index(cloud.xyz, resolution, centers, focal, section["footprint_px"],
                                      section["max_coarsening"])
     points = cloud.xyz[keep]
     sensor = cloud.sensor[keep] if cloud.sensor is not None else None
     del cloud
+    lap("footprint")
     spread = views[:: max(1, len(views) // section["camera_visibility_images"])]
     offsets, ids = direct_visibility(points, spread, resolution)
     center_of = {view[0]: view[3] for view in views}
+    lap("visibility")
     normals, seen = oriented_normals(points, offsets, ids, center_of, resolution, sensor)
+    lap("normals")
     mesh, report = graph_cut_mesh(points, offsets, ids, center_of, normals, seen, section, resolution, sensor)
+    lap("cut")
     splat_mesh, _ = splats(points, mesh, section, resolution)
+    lap("splats")
     o3d.io.write_triangle_mesh(str(folder / "mesh.ply"), mesh)
     o3d.io.write_triangle_mesh(str(folder / "splats.ply"), splat_mesh)
     return {"cloud_points": int(summary["points"]), "mesh_points": len(points), "resolution_m": resolution,
             "tiles": report["tiles"], "tile_points_max": report["tile_points_max"],
             "triangles": len(mesh.triangles), "seen_share": float(seen.mean()),
-            "total_s": time.perf_counter() - start,
+            "total_s": time.perf_counter() - start, **stages,
             **{k: v for k, v in report.items() if k in ("delaunay_s", "rays_s", "graph_cut_s")}}
 
 

@@ -2,7 +2,8 @@
 
 `progress(iterable, desc, total, unit)` wraps a loop (or, without an iterable, is updated by hand
 with `.update(n)`, from a callback say); `watch(desc, total, count)` follows work done inside a
-blocking library call by polling `count()` from a thread. On a terminal (the console stream of
+blocking library call by polling `count()` from a thread; `estimated(progress, desc, seconds)` one
+that reports nothing, by its time against an estimate. On a terminal (the console stream of
 rdc.log) it draws a tqdm bar that disappears when done; elsewhere (a pipe, CI, a test) it draws
 nothing and writes a line every `LOG_EVERY_S` seconds, and one at the end, at DEBUG level: they land
 in the log file, and on the terminal with -v.
@@ -148,6 +149,35 @@ def watch(desc: str, total: int | None, count: Callable[[], int | None], unit: s
             value = count()
             if value is not None:
                 bar.set_count(int(value))
+        bar.close()
+
+
+@contextlib.contextmanager
+def estimated(progress: Callable, desc: str, expected_s: float):
+    """Progress of a blocking call that tells nothing (qhull, a max-flow): its seconds so far against
+    `expected_s`, an estimate from measured rates, so the bar and its time left are estimates (the
+    label says so); held at 99 % while the call runs past it, full when it returns. `progress` is a
+    bar factory (ctx.progress, or `progress` above); one that gives no Progress (the geometry code's
+    default) shows nothing."""
+    total = max(1, int(round(expected_s)))
+    bar = progress(None, f"{desc} (about {duration(expected_s)}, estimated)", total=total, unit="s")
+    if not isinstance(bar, Progress):
+        yield None
+        return
+    started, stop = time.monotonic(), threading.Event()
+
+    def tick() -> None:
+        while not stop.wait(POLL_EVERY_S):
+            bar.set_count(min(int(time.monotonic() - started), int(0.99 * total)))
+
+    thread = threading.Thread(target=tick, daemon=True)
+    thread.start()
+    try:
+        yield bar
+    finally:
+        stop.set()
+        thread.join()
+        bar.set_count(total)
         bar.close()
 
 

@@ -178,3 +178,87 @@ def test_dense_ground_truth_from_the_pipelines_mesh_at_the_true_poses(synth_smal
               f"{ghosts:.3%}; measured pixels {measured_within:.3%} within 1 %")
     assert coverage >= 0.60 and within >= 0.99 and ghosts < 0.002
     assert measured_within >= 0.995
+
+
+def _segment_inside(points, simplex, start, end):
+    """The [t0, t1] share of the segment start -> end inside one tetrahedron (clipped by its four
+    faces' half-spaces), or None: the exact geometry the ray walk must follow."""
+    corners = points[simplex]
+    low, high = 0.0, 1.0
+    for j in range(4):
+        face = np.delete(corners, j, axis=0)
+        normal = np.cross(face[1] - face[0], face[2] - face[0])
+        if normal @ (corners[j] - face[0]) < 0:
+            normal = -normal  # pointing inside
+        at_start, slope = normal @ (start - face[0]), normal @ (end - start)
+        if abs(slope) < 1e-15:
+            if at_start < 0:
+                return None
+            continue
+        t = -at_start / slope
+        low, high = (max(low, t), high) if slope > 0 else (low, min(high, t))
+    return (low, high) if high >= low - 1e-9 else None
+
+
+def test_the_ray_walk_crosses_exactly_the_tetrahedra_on_the_segment():
+    """Each ray's walk (rdc.geometry.delaunay_mesh.ray_votes) against the segment clipped by every
+    tetrahedron: the tetrahedra it votes in all meet the segment, and together they cover it from the
+    point to the camera (or to the hull) without a gap; the votes do not depend on the rays' order."""
+    from scipy.spatial import Delaunay
+
+    from rdc.geometry.delaunay_mesh import ray_votes
+
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-1, 1, (400, 3))
+    tetrahedralization = Delaunay(points, qhull_options="Qbb Qc Qz Q12")
+    simplices, neighbors = tetrahedralization.simplices.astype(np.int64), tetrahedralization.neighbors.astype(np.int64)
+    vertex_tets = tetrahedralization.vertex_to_simplex.astype(np.int64)
+    cameras = rng.uniform(-0.6, 0.6, (30, 3))  # inside the hull: each ray ends in the camera's cell
+    cameras[:10] *= 6  # and outside it: those leave through the hull
+    interior = np.flatnonzero(np.abs(points).max(axis=1) < 0.8)  # a hull vertex's ray may leave at once
+    for ray in range(30):
+        point = rng.choice(interior)
+        facet, source, sink, lost = ray_votes(points, simplices, neighbors, vertex_tets, np.array([point]),
+                                              cameras[[ray]], 1e-6, 0.01)
+        assert lost == 0 and source.sum() == 1 and sink.sum() <= 1
+        walked = np.flatnonzero((facet.sum(axis=1) > 0) | (source > 0))
+        start, end = points[point], cameras[ray]
+        spans = [_segment_inside(points, simplices[tet], start, end) for tet in walked]
+        assert all(span is not None for span in spans), f"ray {ray} votes in a tetrahedron off its segment"
+        spans.sort()
+        reach = spans[0][1]
+        assert spans[0][0] < 1e-4
+        for low, high in spans[1:]:
+            assert low <= reach + 1e-9, f"ray {ray}: a gap in the walk at t = {reach:.4f}"
+            reach = max(reach, high)
+        inside_hull = tetrahedralization.find_simplex(end) >= 0
+        assert reach > 1 - 1e-9 if inside_hull else True
+        if inside_hull:
+            assert source[tetrahedralization.find_simplex(end)] == 1  # the camera's own cell
+    ray_point = rng.integers(len(points), size=500)
+    ends = cameras[rng.integers(30, size=500)]
+    once = ray_votes(points, simplices, neighbors, vertex_tets, ray_point, ends, 1e-6, 0.01)
+    order = rng.permutation(500)
+    shuffled = ray_votes(points, simplices, neighbors, vertex_tets, ray_point[order], ends[order], 1e-6, 0.01)
+    assert all(np.array_equal(a, b) for a, b in zip(once[:3], shuffled[:3]))
+
+
+def test_visibility_transfer_gives_each_point_its_nearest_model_points_images():
+    """transfer_visibility against the plain per-point reading of its rule: a cloud point within reach
+    of a model point takes that point's images, in their order; a point beyond it takes none."""
+    from scipy.spatial import cKDTree
+
+    from rdc.steps.occlusion_mesh import transfer_visibility
+
+    rng = np.random.default_rng(0)
+    model = rng.uniform(0, 10, (500, 3))
+    counts = rng.integers(1, 6, 500)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    ids = rng.integers(0, 50, offsets[-1])
+    cloud = rng.uniform(0, 10, (5000, 3))
+    out_offsets, out_ids = transfer_visibility(cloud, model, offsets, ids, 0.6)
+    distance, nearest = cKDTree(model).query(cloud)
+    assert 0.2 < (distance <= 0.6).mean() < 0.8
+    for k in range(len(cloud)):
+        expected = ids[offsets[nearest[k]]:offsets[nearest[k] + 1]] if distance[k] <= 0.6 else []
+        assert out_ids[out_offsets[k]:out_offsets[k + 1]].tolist() == list(expected)

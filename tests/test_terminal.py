@@ -121,3 +121,27 @@ def test_tables_and_labels_for_people():
         "step    time", "sfm     80.1 s", "export  2.0 s"]
     assert labelled(("fx", "fy", "cx", "cy"), (499.64, 499.6401, 320.0, 240.5)) == \
         "fx 499.64, fy 499.640, cx 320, cy 240.5"
+
+
+def test_a_silent_call_moves_its_bar_by_time_against_the_estimate(caplog):
+    """rdc.progress.estimated: a blocking call that reports nothing (qhull, the max-flow) shows its
+    seconds against an estimate, never full before it returns, full after; the log line says it was
+    an estimate and how long it really took."""
+    import logging
+    import time
+
+    from rdc.progress import estimated, progress
+
+    caplog.set_level(logging.DEBUG, logger="rdc.progress")
+    with estimated(progress, "tetrahedra", 60.0) as bar:
+        time.sleep(1.3)
+        assert 1 <= bar.count < 60
+    assert bar.count == bar.total == 60
+    with estimated(progress, "graph cut", 2.0) as late:
+        time.sleep(3.2)  # runs past its estimate: held below full
+        assert late.count == 1
+    assert late.count == 2
+    lines = [r.getMessage() for r in caplog.records if "graph cut" in r.getMessage()]
+    assert lines and "estimated" in lines[-1] and re.search(r"\b3\.\d s$", lines[-1]), lines
+    with estimated(lambda items, *a, **k: items, "no bar", 5.0) as nothing:
+        assert nothing is None

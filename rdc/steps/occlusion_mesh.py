@@ -72,10 +72,9 @@ def transfer_visibility(cloud_xyz, model_xyz, offsets, ids, max_distance):
     counts = np.zeros(len(cloud_xyz), int)
     counts[found] = offsets[nearest[found] + 1] - offsets[nearest[found]]
     out_offsets = np.concatenate([[0], np.cumsum(counts)])
-    out_ids = np.empty(out_offsets[-1], int)
-    for i in np.flatnonzero(found):
-        out_ids[out_offsets[i]:out_offsets[i + 1]] = ids[offsets[nearest[i]]:offsets[nearest[i] + 1]]
-    return out_offsets, out_ids
+    owner = np.repeat(np.arange(len(cloud_xyz)), counts)  # each output entry's cloud point
+    rank = np.arange(out_offsets[-1]) - out_offsets[owner]  # and its place in that point's list
+    return out_offsets, ids[offsets[nearest[owner]] + rank]
 
 
 SPARSE_RECONSTRUCTION_RATIO = 100  # cloud points per reconstruction point beyond which the SfM is sparse
