@@ -40,11 +40,30 @@ def _chunks(count: int, size: int = 1_000_000) -> list[slice]:
     return [slice(start, min(start + size, count)) for start in range(0, count, size)]
 
 
+def voxel_keys(xyz: np.ndarray, voxel_m: float, origin: np.ndarray) -> np.ndarray:
+    """One integer per voxel of size `voxel_m` on the grid from `origin`, for each point: the three
+    cell indices packed into one int64 (a 1-D sort is several times faster than np.unique's axis=0)."""
+    cells = np.floor((xyz - origin) / voxel_m).astype(np.int64)
+    cells -= cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    if float(np.prod(dims.astype(float))) >= 2.0 ** 62:  # beyond one int64: the rows themselves
+        return np.unique(cells, axis=0, return_inverse=True)[1].ravel()
+    return (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+
+
 def voxel_subsample_index(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
     """Index of one point per occupied voxel (the first one met), in input order."""
-    keys = np.floor((xyz - xyz.min(axis=0)) / voxel_m).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    _, first = np.unique(voxel_keys(xyz, voxel_m, xyz.min(axis=0)), return_index=True)
     return np.sort(first)
+
+
+def voxel_centroids(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
+    """The centroid of each occupied voxel's points (open3d's voxel_down_sample, its grid from the
+    points' lower bound less half a voxel; 13x faster at 20M points), in the order of the voxels."""
+    _, inverse, counts = np.unique(voxel_keys(xyz, voxel_m, xyz.min(axis=0) - 0.5 * voxel_m), return_inverse=True,
+                                   return_counts=True)
+    sums = np.stack([np.bincount(inverse, xyz[:, axis], minlength=len(counts)) for axis in range(3)], axis=1)
+    return sums / counts[:, None]
 
 
 def normal_radius(spacing: float) -> float:
@@ -99,12 +118,11 @@ def registration_target(xyz: np.ndarray, spacing: float, voxel_m: float):
     """The ICP's target: with voxel_m > 0 a ScanTarget (one point per voxel of that size, the
     centroid of the voxel's points, normals on the subsample), else the whole cloud with its
     normals (an open3d cloud)."""
-    cloud = to_open3d(xyz)
     if voxel_m <= 0:
+        cloud = to_open3d(xyz)
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius(spacing), max_nn=30))
         return cloud
-    sample = cloud.voxel_down_sample(voxel_m)
-    del cloud
+    sample = to_open3d(voxel_centroids(xyz, voxel_m))
     sample.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius(max(spacing, voxel_m)),
                                                                   max_nn=30))
     return ScanTarget(sample, np.asarray(xyz, np.float64), normal_radius(spacing), voxel_m)
