@@ -45,7 +45,7 @@ COST = {
     "render_s_per_frame_mpx": 1.2,      # occlusion + ground-truth depth of a frame
     "export_s_per_frame_mpx": 0.45,     # copies, the visualization video
     "flow_s_per_pair_mpx": 0.08,        # render_flow, per frame pair and megapixel (118 pairs in 2.8 s)
-    "mesh_s_per_point": 1.5e-4,         # Delaunay occlusion mesh (benchmarks/occlusion.py: 1M points 4.7 min)
+    "mesh_s_per_point": 1.1e-4,         # occlusion mesh (benchmarks/scale.py, large preset: 6.7M mesh points 760 s)
 }
 MEASURED_ON_CORES = 2
 # export.formats beside kitti, per frame pixel (the small scene's 148 frames): their own depth files

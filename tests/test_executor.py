@@ -279,3 +279,25 @@ def test_run_with_a_scheduler_that_does_not_answer_is_one_line(tmp_path):
     assert len(errors) == 1 and "executor.address" in errors[0] and "tcp://127.0.0.1:1" in errors[0]
     assert "Traceback" not in result.stderr
     assert not (tmp_path / "workspace" / ".rdc").exists()  # no step ran
+
+
+def test_the_cluster_example_config_runs_on_a_scheduler_address():
+    """configs/cluster.yaml with its scheduler address replaced by a running LocalCluster's (what CI
+    can start; a SLURM cluster's address from dask-jobqueue goes in the same place): the executor it
+    makes runs the units on that cluster's worker processes and gives a loop's results."""
+    from distributed import LocalCluster
+
+    from rdc.config import load_config
+    from rdc.executor import make_executor
+
+    config = load_config(Path(__file__).resolve().parents[1] / "configs" / "cluster.yaml")
+    assert config["executor"]["kind"] == "dask" and config["executor"]["address"].startswith("tcp://")
+    assert config["occlusion_mesh"]["parallel_tiles"] > 1
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+        executor = make_executor({**config["executor"], "address": cluster.scheduler_address})
+        try:
+            results = sorted(executor.map(_lookup, range(6), Setup(_table, (10,))))
+        finally:
+            executor.close()
+    assert [result[:2] for result in results] == [(unit, unit * unit) for unit in range(6)]
+    assert os.getpid() not in {result[2] for result in results}
