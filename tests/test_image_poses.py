@@ -122,3 +122,31 @@ def test_a_failed_global_search_says_what_it_tried(tmp_path):
     assert tried["photos"] == [] and len(tried["hypotheses"]) == section["global_hypotheses"]
     assert all(len(h["matrix"]) == 4 and h["photos_posed"] == 0 for h in tried["hypotheses"])
     assert "no photo matches the scan" in str(failure.value)
+
+
+def test_without_a_model_a_photo_of_another_place_gets_no_pose(small_scan_photo, shared_data, tmp_path):
+    """The path without an SfM model (rdc.geometry.scan_views: the photo matched against candidate views
+    of the scan, PnP on the best, then confirmed against the scan rendered at that pose): from the same
+    two views, 60 cm and 5 deg off, the small scene's own photo is confirmed within 5 cm of its true
+    pose, while a real photo of another building in its place is not, says why, and gets no ground truth."""
+    from rdc.geometry import scan_views
+
+    path, camera, true_pose, scan = small_scan_photo
+    near = []
+    for shift, axis in (([0.6, 0.0, 0.0], [0, 1.0, 0]), ([0.0, -0.6, 0.0], [1.0, 0, 0])):
+        turn = Rotation.from_rotvec(np.radians(5.0) * np.array(axis)).as_matrix()
+        near.append((cam_from_world_matrix(true_pose[:, :3].T @ turn, camera_center(true_pose) + shift), "near"))
+    state = scan_views.views_state(scan, scan_views.render_views(scan, camera, near))
+    own, _ = scan_views.pose_photo_unit(state, (path, "pictures/dslr/own.jpg", camera, OPTIONS, None))
+    assert own.status == "confirmed"
+    assert np.linalg.norm(camera_center(np.asarray(own.cam_from_lidar)) - camera_center(true_pose)) < 0.05
+    other = cv2.imread(str(shared_data / "entry-p10" / "images" / "0004.jpg"))
+    foreign = tmp_path / path.name
+    cv2.imwrite(str(foreign), cv2.resize(other, (camera.width, camera.height), interpolation=cv2.INTER_AREA))
+    posed, tried = scan_views.pose_photo_unit(state, (foreign, "pictures/dslr/foreign.jpg", camera, OPTIONS, None))
+    assert posed.status != "confirmed" and posed.reason and tried["views"] == 2
+    print(f"\nwithout a model: own photo {own.status}, "
+          f"{1000 * np.linalg.norm(camera_center(np.asarray(own.cam_from_lidar)) - camera_center(true_pose)):.1f} mm "
+          f"off; another place: {posed.status} ({posed.reason}; tried {tried['tried']})")
+    registration = _write_registration(tmp_path / "registration", {"pictures/dslr/foreign.jpg": posed.as_dict()})
+    assert ScanPoses(registration).photo("pictures/dslr/foreign.jpg", true_pose) is None  # no ground truth
