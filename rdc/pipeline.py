@@ -17,7 +17,7 @@ from rdc.config import section_hash
 from rdc.executor import seed_random_generators
 from rdc.errors import UserError
 from rdc.log import human
-from rdc.progress import RunClock, heartbeat
+from rdc.progress import MemoryPeak, RunClock, heartbeat
 from rdc.step import Context, Step
 from rdc.workspace import Workspace, digest, remove_path
 
@@ -214,8 +214,9 @@ class Pipeline:
         marker.parent.mkdir(parents=True, exist_ok=True)
         marker.write_text(f"{os.getpid()} {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(started))}")
         seed_random_generators()
+        memory = MemoryPeak()
         try:
-            with heartbeat(label or step.name, clock, step.name):
+            with heartbeat(label or step.name, clock, step.name), memory:
                 step.run(ctx)
         except BaseException:
             ws.clear_tmp(list(step.writes))  # the previous outputs and manifest stay: a failed rerun changes nothing
@@ -235,13 +236,14 @@ class Pipeline:
             "outputs": [a for a in step.writes if ws.path(a).exists()],
             "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(started)),
             "wall_s": round(time.time() - started, 3),
+            "peak_rss_gb": round(memory.gb, 3),
             "versions": package_versions(),
             "report": ctx.report,
         }
         ws.write_manifest(step.name, manifest)
         if clock is not None:
             clock.finished(step.name, manifest["wall_s"])
-        log.info(f"{label or step.name}: done in {manifest['wall_s']:.1f} s")
+        log.info(f"{label or step.name}: done in {manifest['wall_s']:.1f} s (peak memory {memory.gb:.2f} GB)")
         if ctx.report:
             log.debug(f"{step.name}: {human(ctx.report)}")
         return manifest

@@ -238,6 +238,53 @@ class RunClock:
 
 
 HEARTBEAT_AFTER_S = 3.0
+MEMORY_SAMPLE_S = 0.2
+
+
+def resident_bytes() -> int:
+    """Resident memory of this process and its child processes (the local executor's workers)."""
+    try:
+        import psutil
+
+        me = psutil.Process()
+        total = me.memory_info().rss
+        for child in me.children(recursive=True):
+            with contextlib.suppress(psutil.Error):
+                total += child.memory_info().rss
+        return total
+    except ImportError:  # psutil comes with dask.distributed; without it, this process alone (Linux)
+        with open("/proc/self/statm") as statm:
+            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class MemoryPeak:
+    """The peak of resident_bytes() while a step runs, sampled every MEMORY_SAMPLE_S from a thread
+    (a spike shorter than that can be missed): per step, where the process's own maximum (ru_maxrss)
+    only grows from step to step. `gb` once the block is left."""
+
+    def __enter__(self) -> "MemoryPeak":
+        self.peak, self._stop = 0, threading.Event()
+        self._sample()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+        return self
+
+    def _sample(self) -> None:
+        with contextlib.suppress(Exception):
+            self.peak = max(self.peak, resident_bytes())
+
+    def _watch(self) -> None:
+        while not self._stop.wait(MEMORY_SAMPLE_S):
+            self._sample()
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+
+    @property
+    def gb(self) -> float:
+        return self.peak / 1e9
 
 
 @contextlib.contextmanager

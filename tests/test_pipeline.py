@@ -156,3 +156,28 @@ def test_an_optional_read_makes_a_dependency_only_when_its_option_is_on(root):
         pipeline.run()
         pipeline.run(only="extra", force=True)
         assert _states(pipeline)["summary"][0] == expected, _states(pipeline)["summary"]
+
+
+def _hungry(ctx):
+    import time
+
+    import numpy as np
+
+    block = np.ones(400_000_000 // 8)  # 400 MB, touched
+    time.sleep(0.6)
+    del block
+    ctx.output("hungry.txt").write_text("fed")
+
+
+def test_each_step_records_its_own_peak_memory(root):
+    """The manifest's peak_rss_gb is the step's own (sampled while it runs), not the process's
+    maximum so far: a step holding 400 MB for 0.6 s shows it, the tiny step after it does not."""
+    from rdc.step import Step
+
+    steps = [Step("hungry", "holds 400 MB", _hungry, writes=("hungry.txt",)),
+             Step("light", "reads a file", lambda ctx: ctx.output("light.txt").write_text(
+                 ctx.read("hungry.txt").read_text()), reads=("hungry.txt",), writes=("light.txt",))]
+    Pipeline(toy_config(root), steps).run()
+    hungry, light = (json.loads((root / "ws" / ".rdc" / f"{name}.json").read_text())["peak_rss_gb"]
+                     for name in ("hungry", "light"))
+    assert hungry - light > 0.35, (hungry, light)
