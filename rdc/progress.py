@@ -238,40 +238,44 @@ class RunClock:
 
 
 HEARTBEAT_AFTER_S = 3.0
-MEMORY_SAMPLE_S = 0.2
-
-
-def resident_bytes() -> int:
-    """Resident memory of this process and its child processes (the local executor's workers)."""
-    try:
-        import psutil
-
-        me = psutil.Process()
-        total = me.memory_info().rss
-        for child in me.children(recursive=True):
-            with contextlib.suppress(psutil.Error):
-                total += child.memory_info().rss
-        return total
-    except ImportError:  # psutil comes with dask.distributed; without it, this process alone (Linux)
-        with open("/proc/self/statm") as statm:
-            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+MEMORY_SAMPLE_S = 0.5
+CHILDREN_EVERY = 10  # samples between two scans for child processes (a scan reads all of /proc: ~2 ms)
 
 
 class MemoryPeak:
-    """The peak of resident_bytes() while a step runs, sampled every MEMORY_SAMPLE_S from a thread
-    (a spike shorter than that can be missed): per step, where the process's own maximum (ru_maxrss)
-    only grows from step to step. `gb` once the block is left."""
+    """The peak resident memory of this process and its child processes (the local executor's
+    workers, a LocalCluster's) while a step runs, sampled every MEMORY_SAMPLE_S from a thread (a
+    spike shorter than that can be missed): per step, where the process's own maximum (ru_maxrss)
+    only grows from step to step. `gb` once the block is left. Without psutil (it comes with
+    dask.distributed), this process alone, on Linux."""
 
     def __enter__(self) -> "MemoryPeak":
-        self.peak, self._stop = 0, threading.Event()
+        self.peak, self._samples, self._children = 0, 0, []
+        self._stop = threading.Event()
         self._sample()
         self._thread = threading.Thread(target=self._watch, daemon=True)
         self._thread.start()
         return self
 
+    def _resident_bytes(self) -> int:
+        try:
+            import psutil
+        except ImportError:
+            with open("/proc/self/statm") as statm:
+                return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        me = psutil.Process()
+        if self._samples % CHILDREN_EVERY == 0:
+            self._children = me.children(recursive=True)
+        self._samples += 1
+        total = me.memory_info().rss
+        for child in self._children:
+            with contextlib.suppress(psutil.Error):
+                total += child.memory_info().rss
+        return total
+
     def _sample(self) -> None:
         with contextlib.suppress(Exception):
-            self.peak = max(self.peak, resident_bytes())
+            self.peak = max(self.peak, self._resident_bytes())
 
     def _watch(self) -> None:
         while not self._stop.wait(MEMORY_SAMPLE_S):

@@ -164,14 +164,14 @@ def _hungry(ctx):
     import numpy as np
 
     block = np.ones(400_000_000 // 8)  # 400 MB, touched
-    time.sleep(0.6)
+    time.sleep(1.2)
     del block
     ctx.output("hungry.txt").write_text("fed")
 
 
 def test_each_step_records_its_own_peak_memory(root):
     """The manifest's peak_rss_gb is the step's own (sampled while it runs), not the process's
-    maximum so far: a step holding 400 MB for 0.6 s shows it, the tiny step after it does not."""
+    maximum so far: a step holding 400 MB for 1.2 s shows it, the tiny step after it does not."""
     from rdc.step import Step
 
     steps = [Step("hungry", "holds 400 MB", _hungry, writes=("hungry.txt",)),
