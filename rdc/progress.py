@@ -124,19 +124,20 @@ def progress(iterable: Iterable | None = None, desc: str = "", total: int | None
 
 
 @contextlib.contextmanager
-def watch(desc: str, total: int | None, count: Callable[[], int | None], unit: str = "it",
-          logger: str = "rdc.progress"):
-    """Progress of a blocking call: `count()` is polled every POLL_EVERY_S seconds from a thread
-    (None or an exception: no news); yields the Progress, which a callback may update as well."""
-    bar = Progress(None, desc, total, unit, logger)
+def _polled(bar: Progress, count: Callable[[], int | None]):
+    """`bar` moved to `count()` every POLL_EVERY_S from a thread while the block runs and once more
+    when it ends (None or an exception: no news), then closed."""
     stop = threading.Event()
+
+    def move() -> None:
+        with contextlib.suppress(Exception):
+            value = count()
+            if value is not None:
+                bar.set_count(int(value))
 
     def poll() -> None:
         while not stop.wait(POLL_EVERY_S):
-            with contextlib.suppress(Exception):
-                value = count()
-                if value is not None:
-                    bar.set_count(int(value))
+            move()
 
     thread = threading.Thread(target=poll, daemon=True)
     thread.start()
@@ -145,11 +146,17 @@ def watch(desc: str, total: int | None, count: Callable[[], int | None], unit: s
     finally:
         stop.set()
         thread.join()
-        with contextlib.suppress(Exception):
-            value = count()
-            if value is not None:
-                bar.set_count(int(value))
+        move()
         bar.close()
+
+
+@contextlib.contextmanager
+def watch(desc: str, total: int | None, count: Callable[[], int | None], unit: str = "it",
+          logger: str = "rdc.progress"):
+    """Progress of a blocking call: `count()` is polled every POLL_EVERY_S seconds from a thread
+    (None or an exception: no news); yields the Progress, which a callback may update as well."""
+    with _polled(Progress(None, desc, total, unit, logger), count) as bar:
+        yield bar
 
 
 @contextlib.contextmanager
@@ -164,21 +171,16 @@ def estimated(progress: Callable, desc: str, expected_s: float):
     if not isinstance(bar, Progress):
         yield None
         return
-    started, stop = time.monotonic(), threading.Event()
+    started, returned = time.monotonic(), threading.Event()
 
-    def tick() -> None:
-        while not stop.wait(POLL_EVERY_S):
-            bar.set_count(min(int(time.monotonic() - started), int(0.99 * total)))
+    def seconds() -> int:
+        return total if returned.is_set() else min(int(time.monotonic() - started), int(0.99 * total))
 
-    thread = threading.Thread(target=tick, daemon=True)
-    thread.start()
-    try:
-        yield bar
-    finally:
-        stop.set()
-        thread.join()
-        bar.set_count(total)
-        bar.close()
+    with _polled(bar, seconds):
+        try:
+            yield bar
+        finally:
+            returned.set()
 
 
 def sqlite_rows(database, table: str) -> int | None:
