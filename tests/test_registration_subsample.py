@@ -29,7 +29,11 @@ def surface(density: float, rng: np.random.Generator) -> np.ndarray:
     return points + rng.normal(0, 0.003, points.shape)
 
 
-def test_the_subsampled_target_gives_the_full_resolution_registration():
+def test_the_subsampled_target_gives_the_full_resolution_registration(caplog):
+    import logging
+
+    from rdc.progress import progress
+
     section = {key: option.default for key, option in SCHEMA["register_lidar"].items()}
     rng = np.random.default_rng(0)
     scan = surface(5_000, rng)  # 1.4 cm apart
@@ -47,8 +51,13 @@ def test_the_subsampled_target_gives_the_full_resolution_registration():
     sample.near(scan[:1], 0.01)
     assert np.abs((sample.normals_at(index) * np.asarray(full.normals)[index]).sum(axis=1)).min() > 0.999
     expected, _ = fine_registration(source, full, np.eye(4), section, spacing)
-    found, details = fine_registration(source, sample, np.eye(4), section, spacing)
+    with caplog.at_level(logging.DEBUG, logger="rdc"):
+        found, details = fine_registration(source, sample, np.eye(4), section, spacing, progress)
     assert details["icp"][-1].get("full_resolution")
+    # its progress: a line per stage in the log, and the stages counted against their number known beforehand
+    stages = len(details["icp"])
+    assert sum(m.startswith("ICP at ") for m in caplog.messages) == stages > 5
+    assert f"ICP stages: {stages}/{stages} stage (100 %)" in caplog.messages[-1]
     # at the model's centroid and at cameras 5 m around it
     probes = np.vstack([source.mean(axis=0), source.mean(axis=0) + 5 * Rotation.random(8, 0).apply([1, 0, 0])])
     difference = np.linalg.norm(Sim3.from_matrix(found).apply(probes) - Sim3.from_matrix(expected).apply(probes), axis=1)

@@ -5,6 +5,8 @@ cameras see that the scan lacks."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
@@ -15,6 +17,7 @@ from rdc.geometry.cloud_ops import point_to_plane_icp_with_scale, to_open3d
 from rdc.geometry.sim3 import Sim3
 
 reg = o3d.pipelines.registration
+log = logging.getLogger("rdc.register_lidar")
 
 
 def check_similarity(matrix: np.ndarray, source: str) -> None:
@@ -37,42 +40,49 @@ def _icp(source, target, distance, init, with_scaling, iterations):
     return reg.registration_icp(source, target, distance, init, estimation, criteria)
 
 
+def halving(start: float, stop: float) -> list[float]:
+    """`start`, halved down to `stop` (the last one), as the ICP's stages run."""
+    distances = [start]
+    while distances[-1] > stop:
+        distances.append(max(distances[-1] / 2, stop))
+    return distances
+
+
 def fine_registration(source_xyz: np.ndarray, target, init: np.ndarray, section: dict,
-                      spacing: float) -> tuple[np.ndarray, dict]:
+                      spacing: float, progress=None) -> tuple[np.ndarray, dict]:
     """Multi-scale ICP with scale, then point-to-plane with a robust kernel at the finest scale.
 
     `target`: the scan with its normals (an open3d cloud), or a cloud_ops.ScanTarget (its voxel
     subsample, see registration_target): then every stage runs on the subsample (the point-to-point
     ones down to twice its voxel) but the point-to-plane ones within twice final_distance_m, which
     run on the full-resolution points within their reach of the reconstruction: the last stages
-    converge where the whole cloud's do."""
+    converge where the whole cloud's do. `progress` (rdc.progress's signature): a bar over the stages."""
     cloud = getattr(target, "cloud", target)
     source = to_open3d(source_xyz)
     transform = np.asarray(init, float)
-    distance = section["initial_distance_m"]
     finest = max(section["final_distance_m"], 3 * spacing)
     # on a subsample the point-to-point stages stop at twice its voxel (a closer one finds too few)
-    stop = max(finest, 2 * getattr(target, "voxel_m", 0.0))
+    point_stages = halving(section["initial_distance_m"], max(finest, 2 * getattr(target, "voxel_m", 0.0)))
+    # Point-to-plane with scale at the finer scales: the cloud's normals, not its sampling, decide.
+    plane_stages = halving(min(section["initial_distance_m"], 8 * finest), section["final_distance_m"])
+    bar = (progress or (lambda items, *a, **k: items))(None, "ICP stages", len(point_stages) + len(plane_stages),
+                                                       "stage")
     history = []
-    while True:
+    for distance in point_stages:
         result = _icp(source, cloud, distance, transform, True, section["max_iterations"])
-        scale = Sim3.from_matrix(result.transformation).scale
         history.append({"distance_m": distance, "fitness": result.fitness, "rmse_m": result.inlier_rmse,
-                        "scale": scale})
+                        "scale": Sim3.from_matrix(result.transformation).scale})
+        _stage_done(bar, history[-1])
         if result.fitness < 0.05:
+            _close(bar)
             raise UserError(f"ICP lost the overlap at correspondence distance {distance:.3g} m (fitness "
                             f"{result.fitness:.3f}): no overlap between the cloud and the reconstruction? "
                             "Check registration/report.png, or give register_lidar.manual_matrix")
         transform = np.asarray(result.transformation)
-        if distance <= stop:
-            break
-        distance = max(distance / 2, stop)
-    # Point-to-plane with scale at the finer scales: the cloud's normals, not its sampling, decide.
     target_xyz, normals = np.asarray(cloud.points), np.asarray(cloud.normals)
     tree = cKDTree(target_xyz)
-    distance, finest = min(section["initial_distance_m"], 8 * finest), section["final_distance_m"]
-    full_within = 2 * finest if cloud is not target else -np.inf
-    while True:
+    full_within = 2 * section["final_distance_m"] if cloud is not target else -np.inf
+    for distance in plane_stages:
         if distance <= full_within:
             transform, fitness, rmse = _point_to_plane_full(source_xyz, target, transform, distance,
                                                             section["max_iterations"])
@@ -82,10 +92,21 @@ def fine_registration(source_xyz: np.ndarray, target, init: np.ndarray, section:
         history.append({"distance_m": distance, "fitness": fitness, "rmse_m": rmse,
                         "scale": Sim3.from_matrix(transform).scale, "point_to_plane": True}
                        | ({"full_resolution": True} if distance <= full_within else {}))
-        if distance <= finest:
-            break
-        distance = max(distance / 2, finest)
+        _stage_done(bar, history[-1])
+    _close(bar)
     return transform, {"icp": history}
+
+
+def _stage_done(bar, stage: dict) -> None:
+    log.debug(f"ICP at {stage['distance_m']:.3g} m{' (point to plane)' if stage.get('point_to_plane') else ''}: "
+              f"fitness {stage['fitness']:.3f}, rmse {stage['rmse_m']:.3g} m, scale {stage['scale']:.5f}")
+    if hasattr(bar, "update"):
+        bar.update()
+
+
+def _close(bar) -> None:
+    if hasattr(bar, "close"):
+        bar.close()
 
 
 def _point_to_plane_full(source_xyz, target, transform, distance, iterations):
@@ -139,14 +160,16 @@ def uncovered_areas(aligned: np.ndarray, distances: np.ndarray, threshold: float
              "far_share": float(f / c)} for k, c, f in zip(keys[bad], counts[bad], far[bad])]
 
 
-def refine(source_xyz, target, init, section, spacing, photos, scan, options, report) -> dict[str, np.ndarray]:
+def refine(source_xyz, target, init, section, spacing, photos, scan, options, report,
+           progress=None) -> dict[str, np.ndarray]:
     """{method: transform}: the ICP with scale where the reconstruction has points enough (on a
     dense reconstruction the most precise: 5 mm on the synthetic scenes where the photos' alone give
     2 cm), and the photos' own correspondences with the rendered scan (what holds on a sparse one)."""
     results = {}
     if len(source_xyz) >= section["icp_min_points"]:
         try:
-            results["icp"], details = fine_registration(source_xyz, target, np.asarray(init, float), section, spacing)
+            results["icp"], details = fine_registration(source_xyz, target, np.asarray(init, float), section, spacing,
+                                                        progress)
             report.update(details)
         except UserError as error:
             if scan is None:

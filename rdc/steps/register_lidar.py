@@ -83,7 +83,7 @@ def run(ctx: Context) -> None:
     if manual is not None:
         report["method"] = "manual" + (" + refinement" if section["refine"] else " (as given)")
         log.info(f"manual registration from {section['manual_matrix']}" + (", refined" if section["refine"] else ""))
-        results = refine(source_xyz, target, manual, section, spacing, photos, scan, options, report) \
+        results = refine(source_xyz, target, manual, section, spacing, photos, scan, options, report, ctx.progress) \
             if section["refine"] else {"as given": manual}
     else:
         if georegistered:
@@ -104,7 +104,7 @@ def run(ctx: Context) -> None:
                                     "MeshLab .mlp)") from None
                 report["method"] = "photos against the scan + refinement"
                 report["global_search_failed"] = str(failure)
-        results = refine(source_xyz, target, init, section, spacing, photos, scan, options, report)
+        results = refine(source_xyz, target, init, section, spacing, photos, scan, options, report, ctx.progress)
         for method, transform in list(results.items()):
             scale = Sim3.from_matrix(transform).scale
             if georegistered and abs(np.log(scale)) > np.log(1 + section["max_scale_change"]):
