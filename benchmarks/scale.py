@@ -12,9 +12,11 @@ with the ground truth's quality against the true depth.
 (benchmarks/scale_frames.py: two small-preset scenes alike but for their videos' length).
 --part dask: on the 10N scene, localize_videos and render_depth on the local executor and on a Dask
 LocalCluster of 1 and 2 workers, as throughput and ratios.
+Then (two sizes given) the paper's case, 100M points and 65,000 frames, projected from the measured
+rates per stage on this machine and on 8 workers (print_projection).
 
     python benchmarks/scale.py --part memory [--scene /tmp/rdc_large] [--points 2000000 20000000]
-    python benchmarks/scale.py --part frames [--frames 20]    # or --part dask, or --part all
+    python benchmarks/scale.py --part frames [--frames 20]    # or --part dask, or --part all, or several
 """
 
 from __future__ import annotations
@@ -228,7 +230,8 @@ def one_step(step: str, scene: Path, folder: Path) -> dict:
     return {"step": step, "wall_s": time.perf_counter() - start, "peak_rss_gb": peak_gb(), **result}
 
 
-def memory_part(scene: Path, work: Path, sizes: list[int]) -> None:
+def memory_part(scene: Path, work: Path, sizes: list[int]) -> dict:
+    """Each step's result at each size, keyed (points, step); prints them, and their ratios."""
     ensure_scene(scene)
     results = {}
     for points in sizes:
@@ -251,11 +254,93 @@ def memory_part(scene: Path, work: Path, sizes: list[int]) -> None:
                 a, b = results[small, step], results[large, step]
                 print(f"{step:<15} {large / 1e6:g}M / {small / 1e6:g}M points: time "
                       f"{b['wall_s'] / a['wall_s']:.2f}x, peak memory {b['peak_rss_gb'] / a['peak_rss_gb']:.2f}x")
+    return results
+
+
+PAPER_POINTS, PAPER_FRAMES, PAPER_WORKERS = 100e6, 65_000, 8  # the paper's case: a UAV survey, its videos
+
+
+def _grown(seconds_at: dict[float, float], size: float) -> tuple[float, float]:
+    """(seconds at `size`, exponent): the power law through the two measured sizes, t = a * n^e."""
+    (n1, t1), (n2, t2) = sorted(seconds_at.items())
+    exponent = float(np.log(t2 / t1) / np.log(n2 / n1)) if t1 > 0 and t2 > 0 else 1.0
+    return t2 * (size / n2) ** exponent, exponent
+
+
+def projection_rows(points: dict, sizes: list[int], frames: dict | None) -> list[tuple]:
+    """(stage, measured rate at each size, exponent, seconds at the paper's case on one machine and on
+    PAPER_WORKERS workers) from the memory part's `points` results and the frames part's `frames` rows.
+    A point stage grows by the power law through its two sizes; a frame stage is linear in frames at
+    its rate of the larger run. What spreads over workers: the occlusion mesh's tiles (its cut; what
+    comes before it does not), render_depth's and localize_videos' frames; the rest runs on one."""
+    small, large = sorted(sizes)
+    rows = []
+
+    def at(step: str, key: str) -> dict[float, float]:
+        return {n: points[n, step][key] for n in (small, large) if (n, step) in points}
+
+    for step in ("prepare_lidar", "register_lidar"):
+        seconds = at(step, "wall_s")
+        if len(seconds) == 2:
+            total, exponent = _grown(seconds, PAPER_POINTS)
+            rows.append((step if step == "prepare_lidar" else "register_lidar (scan part)",
+                         [seconds[n] / n * 1e6 for n in (small, large)], "s per M points", exponent, total, total))
+    mesh = at("occlusion_mesh", "total_s")
+    if len(mesh) == 2:
+        cut = at("occlusion_mesh", "cut_s")
+        before, before_exponent = _grown({n: mesh[n] - cut[n] for n in mesh}, PAPER_POINTS)
+        tiles, tiles_exponent = _grown(cut, PAPER_POINTS)
+        rows.append(("occlusion_mesh, before the tiles", [(mesh[n] - cut[n]) / n * 1e6 for n in (small, large)],
+                     "s per M points", before_exponent, before, before))
+        rows.append(("occlusion_mesh, the tiles", [cut[n] / n * 1e6 for n in (small, large)], "s per M points",
+                     tiles_exponent, tiles, tiles / PAPER_WORKERS))
+    frame_s = at("render_depth", "frame_s")
+    if len(frame_s) == 2:
+        per_frame, exponent = _grown(frame_s, PAPER_POINTS)
+        setup, _ = _grown(at("render_depth", "setup_s"), PAPER_POINTS)
+        rows.append(("render_depth (frames of the large scan)", [frame_s[n] * 1e3 for n in (small, large)],
+                     "s per k frames", exponent, setup + PAPER_FRAMES * per_frame,
+                     setup + PAPER_FRAMES * per_frame / PAPER_WORKERS))
+    if frames:
+        longer = frames[max(frames)]
+        rate = {n: row["localize_s"] / max(row["sequential"], 1) for n, row in sorted(frames.items())}
+        per_frame = rate[max(frames)]
+        rows.append(("localize_videos", [v * 1e3 for v in rate.values()], "s per k frames", 1.0,
+                     PAPER_FRAMES * per_frame, PAPER_FRAMES * per_frame / PAPER_WORKERS))
+        rows.append(("sfm (sampled frames: not the video's length)", [row["sfm_s"] for row in frames.values()],
+                     "s per run", 0.0, longer["sfm_s"], longer["sfm_s"]))
+    return rows
+
+
+def print_projection(points: dict, sizes: list[int], frames: dict | None) -> None:
+    rows = projection_rows(points, sizes, frames)
+    if not rows:
+        return
+    small, large = sorted(sizes)
+    print(f"\nthe paper's case ({PAPER_POINTS / 1e6:.0f}M points, {PAPER_FRAMES:,} frames of 640x480), projected "
+          f"from rates at {small / 1e6:g}M and {large / 1e6:g}M points"
+          + (f" and {min(frames)} / {max(frames)} frames per video" if frames else "") + " on this machine:")
+    print(f"{'stage':<45} {'rate at the two sizes':>30} {'exponent':>9} {'1 machine':>11} "
+          f"{f'{PAPER_WORKERS} workers':>11}")
+    for stage, rates, unit, exponent, one, many in rows:
+        text = " / ".join(f"{r:.3g}" for r in rates) + f" {unit}"
+        print(f"{stage:<45} {text:>30} {exponent:>9.2f} {one / 3600:>10.2f}h {many / 3600:>10.2f}h")
+    one, many = sum(r[4] for r in rows), sum(r[5] for r in rows)
+    print(f"{'the stages above':<45} {'':>30} {'':>9} {one / 3600:>10.2f}h {many / 3600:>10.2f}h "
+          f"(not counted: photos, export, flow)")
+    for step in STEPS:
+        if (small, step) in points and (large, step) in points:
+            gb = [points[n, step]["peak_rss_gb"] for n in (small, large)]
+            grown, exponent = _grown(dict(zip((small, large), gb)), PAPER_POINTS)
+            print(f"{step:<15} peak memory {gb[0]:.2f} / {gb[1]:.2f} GB: {gb[0] / small * 1e6:.3f} / "
+                  f"{gb[1] / large * 1e6:.3f} GB per M points; at {PAPER_POINTS / 1e6:.0f}M points {grown:.1f} GB "
+                  f"(exponent {exponent:.2f})")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", choices=("memory", "frames", "dask", "all"), default="all")
+    parser.add_argument("--part", choices=("memory", "frames", "dask", "all"), nargs="+", default=["all"],
+                        help="one or more parts (all: the three)")
     parser.add_argument("--scene", type=Path, default=Path("/tmp/rdc_large"), help="the large preset (generated "
                         "there when absent)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/rdc_scale"), help="workspaces of the memory part")
@@ -267,22 +352,26 @@ def main() -> None:
     parser.add_argument("--one", choices=STEPS, help=argparse.SUPPRESS)
     parser.add_argument("--folder", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    parts = {"memory", "frames", "dask"} if "all" in args.part else set(args.part)
     if args.one:
         print(json.dumps(one_step(args.one, args.scene, args.folder)))
         return
-    if args.part in ("memory", "all"):
-        memory_part(args.scene, args.work, args.points)
-    if args.part in ("frames", "dask", "all"):
+    points, frames = {}, None
+    if "memory" in parts:
+        points = memory_part(args.scene, args.work, args.points)
+    if parts & {"frames", "dask"}:
         from scale_frames import _scene, dask_part, frames_part
 
         root = args.work / "frames"
-        if args.part in ("frames", "all"):
-            large = frames_part(root, args.frames, args.chunk_frames)
+        if "frames" in parts:
+            large, frames = frames_part(root, args.frames, args.chunk_frames)
         else:
             large = _scene(root, 10 * args.frames, args.chunk_frames)
             _run_until_render(large)
-        if args.part in ("dask", "all"):
+        if "dask" in parts:
             dask_part(large)
+    if len(args.points) == 2 and (points or frames):
+        print_projection(points, args.points, frames)
 
 
 def _run_until_render(config_path: Path) -> None:

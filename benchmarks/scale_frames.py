@@ -80,7 +80,8 @@ def _rerun_alone(config_path: Path, step: str, artifact: str, executor: dict) ->
     _run(config_path, executor, only=step)
 
 
-def frames_part(root: Path, n: int, chunk_frames: int) -> Path:
+def frames_part(root: Path, n: int, chunk_frames: int) -> tuple[Path, dict]:
+    """The 10N scene's config and, per frames per video, each step's seconds and frames."""
     rows = {}
     for frames in (n, 10 * n):
         config_path = _scene(root, frames, chunk_frames)
@@ -113,7 +114,7 @@ def frames_part(root: Path, n: int, chunk_frames: int) -> Path:
         frames_ratio = large[count] / small[count]
         print(f"{step}: 10N took {ratio:.2f}x the time of N for {frames_ratio:.2f}x the frames "
               f"(per frame {ratio / frames_ratio:.2f}x; goal: 10N <= 11x N)")
-    return _scene(root, 10 * n, chunk_frames)
+    return _scene(root, 10 * n, chunk_frames), rows
 
 
 def dask_part(config_path: Path) -> None:

@@ -109,17 +109,22 @@ def _cmd_run(args) -> int:
     finally:
         pipeline.close()  # a stopped run too: the page shows what ran, and a rejected registration's report
         page = _write_report(Path(config["workspace"]))
-    _print_run_summary(pipeline, page)
+    _print_run_summary(pipeline, page, estimate)
     return 0
 
 
-def _print_run_summary(pipeline, page: Path | None) -> None:
+def _print_run_summary(pipeline, page: Path | None, estimate: dict) -> None:
     from rdc.log import log_file_path, text_table
+    from rdc.preflight import against_estimate
 
     ran = [name for name, outcome, _ in pipeline.outcomes if outcome == "ran"]
     print(f"ran {len(ran)} step(s): {', '.join(ran) or 'nothing to do'}")
     rows = [("step", "result", "time")] + [(name, outcome, wall) for name, outcome, wall in pipeline.outcomes]
     print(text_table(rows))
+    if estimate and pipeline.measured:  # what the run took beside what rdc check said it would
+        table = text_table(against_estimate(pipeline.measured, estimate))
+        print(f"against rdc check's estimates (on {estimate['cores']} cores):\n{table}")
+        log.info(f"the steps that ran against rdc check's estimates:\n{table}")
     print(text_table([("report", str(page) if page else "not written (see the log)"),
                       ("log", str(log_file_path() or "none"))]))
 

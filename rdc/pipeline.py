@@ -164,9 +164,10 @@ class Pipeline:
     def run(self, only: str | None = None, start: str | None = None, until: str | None = None,
             force: bool = False, estimate: dict | None = None) -> list[str]:
         """Run the selected steps that are stale or pending (all with `force`, `only` always); `estimate`:
-        rdc check's seconds per step, for the run's time left. `outcomes`: (step, result, time) of each."""
+        rdc check's seconds per step, for the run's time left. `outcomes`: (step, result, time) of each;
+        `measured`: the wall seconds and peak memory (GB) of each step that ran."""
         ran = []
-        self.outcomes = []
+        self.outcomes, self.measured = [], {}
         selected = self.select(only, start, until)
         clock = RunClock([s.name for s in selected], estimate)
         if any(s.name == "georegister" for s in selected) and self.config.get("lidar") == "none" and \
@@ -186,6 +187,7 @@ class Pipeline:
             log.info(f"{label}: running{_why(state)}{clock.left_text(step.name)}")
             manifest = self.run_step(step, label, clock)
             self.outcomes.append((step.name, "ran", f"{manifest['wall_s']:.1f} s"))
+            self.measured[step.name] = {"wall_s": manifest["wall_s"], "peak_rss_gb": manifest["peak_rss_gb"]}
             ran.append(step.name)
         return ran
 

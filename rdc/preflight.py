@@ -37,8 +37,8 @@ COST = {
     "flow_npy_bytes_per_px": 8.0,       # the export's .npy (float32 u, v)
     "flow_png_bytes_per_px": 0.4,       # the export's KITTI flow PNG, mostly empty
     "cloud_bytes_per_point": 60.0,      # prepare_lidar's float32 copies (+ colours, normals)
-    "memory_bytes_per_cloud_point": 250.0,   # open3d cloud + KD-tree + normals while cleaning
-    "memory_bytes_per_mesh_point": 5000.0,   # Delaunay + graph cut: 5 GB at 1M points
+    "process_bytes": 0.5e9,             # rdc's own process with its libraries loaded, before any data
+    "memory_bytes_per_cloud_point": 150.0,   # prepare_lidar: chunks, cleaning (10M points 1.98 GB, 20M 3.5 GB)
     "sfm_s_per_image_mpx": 8.0,         # SIFT + exhaustive matching + mapping, per sampled image
     "localize_s_per_frame_mpx": 1.65,   # extraction + matching + PnP of a video frame
     "register_s_per_photo_mpx": 14.0,   # register_lidar: a verified photo's render + matching
@@ -46,7 +46,16 @@ COST = {
     "export_s_per_frame_mpx": 0.45,     # copies, the visualization video
     "flow_s_per_pair_mpx": 0.08,        # render_flow, per frame pair and megapixel (118 pairs in 2.8 s)
     "mesh_s_per_point": 1.1e-4,         # occlusion mesh (benchmarks/scale.py, large preset: 6.7M mesh points 760 s)
+    # The scan-sized parts, per cloud point (benchmarks/scale.py, large preset, 2 idle cores):
+    "prepare_s_per_point": 7.2e-6,      # prepare_lidar: read, clean, write (20M points 144 s)
+    "register_s_per_point": 6.2e-6,     # register_lidar's ICP target: voxels, normals, ICP (20M points 124 s)
+    "register_bytes_per_point": 175.0,  # its peak (20M points 4.0 GB)
+    "mesh_base_bytes_per_point": 280.0,  # occlusion mesh: points, rays, normals of the whole mesh input
+    "mesh_cut_bytes_per_point": 3000.0,  # Delaunay + graph cut of a tile, per tile point (1.23M points in one
+                                         # 4.47 GB, 6.74M points in tiles of <= 0.93M 5.22 GB)
 }
+GRAPH_CUT_BUDGET_BYTES_PER_POINT = 6000.0  # rdc.geometry.tiled_mesh's tile budget: points per GB of memory_gb
+TILE_FILL = 0.7  # the largest tile against its budget (8 tiles of at most 0.93M points for 1.33M allowed)
 MEASURED_ON_CORES = 2
 # export.formats beside kitti, per frame pixel (the small scene's 148 frames): their own depth files
 # and (colmap) the undistorted images; the other images are links.
@@ -249,16 +258,19 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
                         + formats_per_px)
             + video_px * len(strides) * flow_per_px
             + cloud_points * COST["cloud_bytes_per_point"])
-    mesh_section = config.get("occlusion_mesh", {})
-    mesh_budget = (mesh_section.get("memory_gb") or 8.0) * 1e9 * (mesh_section.get("parallel_tiles") or 1)
-    memory = max(cloud_points * COST["memory_bytes_per_cloud_point"],
-                 min(mesh_points * COST["memory_bytes_per_mesh_point"], mesh_budget))
+    steps_gb = {name: (COST["process_bytes"] + data) / GB for name, data in {
+        "prepare_lidar": cloud_points * COST["memory_bytes_per_cloud_point"],
+        "register_lidar": cloud_points * COST["register_bytes_per_point"],
+        "occlusion_mesh": _mesh_bytes(mesh_points, config.get("occlusion_mesh", {}))}.items()}
+    memory = max(steps_gb.values()) * GB
     cores = os.cpu_count() or 1
     speed = MEASURED_ON_CORES / min(cores, 8)  # the steps use every core, up to a point
     steps_s = {name: speed * s for name, s in {
+        "prepare_lidar": cloud_points * COST["prepare_s_per_point"],
         "sfm": sum(n * mpx for n, mpx in sift) * COST["sfm_s_per_image_mpx"],
         "localize_videos": sum(n * _capped_mpx(px, a, sift_side) for n, px, a in videos_px) * COST["localize_s_per_frame_mpx"],
-        "register_lidar": verified * render_mpx * COST["register_s_per_photo_mpx"],
+        "register_lidar": verified * render_mpx * COST["register_s_per_photo_mpx"]
+                          + cloud_points * COST["register_s_per_point"],
         "occlusion_mesh": mesh_points * COST["mesh_s_per_point"],
         "render_depth": frame_px / 1e6 * COST["render_s_per_frame_mpx"],
         "render_flow": video_px / 1e6 * len(strides) * COST["flow_s_per_pair_mpx"],
@@ -266,9 +278,37 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     seconds = sum(steps_s.values())
     total_memory, available_memory = memory_bytes()
     return {"disk_gb": disk / GB, "memory_gb": max(memory, 1e9) / GB, "time_s": seconds, "steps_s": steps_s,
+            "steps_gb": steps_gb,
             "cores": cores,
             "free_gb": free_disk_bytes(Path(config["workspace"])) / GB, "memory_total_gb": total_memory / GB,
             "memory_available_gb": available_memory / GB, "mesh_points": mesh_points, "cloud_points": cloud_points}
+
+
+def _mesh_bytes(mesh_points: float, section: dict) -> float:
+    """The occlusion mesh's peak: its whole input, and the Delaunay graph cut of its largest tile (one
+    tile up to the memory_gb budget, else tiles of about TILE_FILL of it, parallel_tiles at once)."""
+    budget_points = (section.get("memory_gb") or 8.0) * GB / GRAPH_CUT_BUDGET_BYTES_PER_POINT
+    tile_points = mesh_points if mesh_points <= budget_points else TILE_FILL * budget_points
+    return (mesh_points * COST["mesh_base_bytes_per_point"]
+            + tile_points * COST["mesh_cut_bytes_per_point"] * (section.get("parallel_tiles") or 1))
+
+
+def against_estimate(measured: dict[str, dict], estimate: dict) -> list[tuple]:
+    """Rows (step, time, estimated, peak memory, estimated) of the steps that ran, beside rdc check's
+    estimates where it makes one ('-' where it does not)."""
+    seconds, gb = estimate.get("steps_s") or {}, estimate.get("steps_gb") or {}
+    rows = [("step", "time", "estimated", "peak memory", "estimated")]
+    for name, figures in measured.items():
+        wall = figures["wall_s"]
+        rows.append((name, duration(wall) if wall >= 90 else f"{wall:.1f} s",
+                     duration(seconds[name]) if name in seconds else "-",
+                     f"{figures['peak_rss_gb']:.2f} GB", f"{gb[name]:.2f} GB" if name in gb else "-"))
+    if len(measured) > 1:  # the run's time is the sum of its steps', its peak the largest step's
+        rows.append(("these steps", duration(sum(f["wall_s"] for f in measured.values())),
+                     duration(sum(seconds.get(name, 0.0) for name in measured)),
+                     f"{max(f['peak_rss_gb'] for f in measured.values()):.2f} GB",
+                     f"{max((gb[n] for n in measured if n in gb), default=estimate.get('memory_gb', 0.0)):.2f} GB"))
+    return rows
 
 
 # --- the report ----------------------------------------------------------------------------------

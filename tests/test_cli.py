@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -47,6 +48,14 @@ def test_run_status_and_log_file(tmp_path, shared_data):
     assert "ran 1 step(s): prepare_lidar" in result.stdout
     assert "prepare_lidar: done" in result.stderr  # the terminal keeps rdc's own lines
     assert "prepare_lidar: done" in log.read_text()
+    # what the step took beside rdc check's estimate, on the terminal and in the log
+    manifest = json.loads((tmp_path / "workspace" / ".rdc" / "prepare_lidar.json").read_text())
+    table = result.stdout.split("against rdc check's estimates")[1].splitlines()
+    assert table[1].split() == ["step", "time", "estimated", "peak", "memory", "estimated"]
+    row = table[2].split()
+    assert row[0] == "prepare_lidar" and row[-4:-2] == [f"{manifest['peak_rss_gb']:.2f}", "GB"] and row[-1] == "GB"
+    assert float(row[-2]) > 0
+    assert "against rdc check's estimates:\n" + "\n".join(table[1:3]) in log.read_text()
     status = rdc("status", "--config", str(config))
     lines = dict(line.split(None, 1) for line in status.stdout.splitlines())
     assert lines["prepare_lidar"].strip() == "done"
