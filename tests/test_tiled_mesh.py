@@ -60,14 +60,33 @@ def _depth_maps(triangles, points, cameras):
     return np.concatenate(depths)
 
 
+BARS = []  # the bars the tiled cut in this process opened, by label
+
+
+def _recorded(items, desc, *args, **kwargs):
+    from rdc.progress import progress
+
+    BARS.append(desc)
+    return progress(items, desc, *args, **kwargs)
+
+
 @pytest.fixture(scope="module")
 def untiled_and_tiled(seen_surface):
     points, ray_point, ray_end, _ = seen_surface
     resolution = 0.2
     untiled, _ = graph_cut_triangles(points, ray_point, ray_end, resolution, unseen_matter_weight=1.0)
     tiled, report = tiled_graph_cut(points, ray_point, ray_end, resolution, max_points=8000, overlap_m=2.0,
-                                    unseen_matter_weight=1.0)
+                                    unseen_matter_weight=1.0, progress=_recorded)
     return untiled, tiled, report
+
+
+def test_tiles_cut_here_show_their_own_stages(untiled_and_tiled):
+    """One tile at a time in this process: under the tiles' bar, each tile's qhull, ray votes and
+    graph cut have bars of their own (a worker's could not reach the terminal)."""
+    report = untiled_and_tiled[2]
+    assert BARS[0] == "occlusion mesh: tiles"
+    for stage in ("tetrahedra (qhull)", "ray votes", "graph cut"):
+        assert sum(stage in bar for bar in BARS) == report["tiles"] >= 4, BARS
 
 
 def test_tiles_partition_space_and_respect_the_budget(seen_surface):

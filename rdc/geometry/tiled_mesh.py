@@ -81,7 +81,9 @@ def tiled_graph_cut(points: np.ndarray, ray_point: np.ndarray, ray_end: np.ndarr
 
     The tiles are units of `executor` (rdc.executor; default: one after another in this process),
     `parallel_tiles` at a time whatever the executor's workers (each tile's cut takes the memory
-    budget): each worker holds the points and rays once, and one tile's graph cut at a time."""
+    budget): each worker holds the points and rays once, and one tile's graph cut at a time. Tiles
+    cut one at a time in this process show their own stages' bars (qhull, ray votes, graph cut)
+    under the tiles' bar."""
     points = np.ascontiguousarray(points, np.float64)
     cores = tile_cores(points, max_points, overlap_m)
     if len(cores) == 1:
@@ -90,8 +92,10 @@ def tiled_graph_cut(points: np.ndarray, ray_point: np.ndarray, ray_end: np.ndarr
         return triangles, {**report, "tiles": 1, "tile_points_max": len(points)}
     log.info(f"occlusion mesh in {len(cores)} tiles of at most {max_points} points ({overlap_m:.3g} m overlap)")
     ray_point, ray_end = np.asarray(ray_point, np.int64), np.asarray(ray_end, np.float64)
-    setup = Setup(_tile_state, (points, ray_point, ray_end, resolution_m, overlap_m, cut_options))
     executor = executor if executor is not None else LocalExecutor()
+    in_process = executor.kind == "local" and parallel_tiles == 1  # a tile's own bars can reach the terminal
+    inner = {"progress": progress} if in_process else {}
+    setup = Setup(_tile_state, (points, ray_point, ray_end, resolution_m, overlap_m, {**cut_options, **inner}))
     # in order: the merged triangles are the same, in the same order, on any executor
     results = executor.map(_cut_tile, cores, setup, workers=parallel_tiles, ordered=True, at_once=parallel_tiles)
     kept, tile_reports = [], []
