@@ -54,6 +54,9 @@ COST = {
     "mesh_cut_bytes_per_point": 3000.0,  # Delaunay + graph cut of a tile, per tile point (1.23M points in one
                                          # 4.47 GB, 6.74M points in tiles of <= 0.93M 5.22 GB)
 }
+# The occlusion mesh's footprint voxels keep fewer points where the cameras are far, which only the
+# posed cameras tell: 0.34 (the large preset's 20M points) to 0.63 (its 2M; the small scene 0.63).
+FOOTPRINT_SHARE = 0.5
 GRAPH_CUT_BUDGET_BYTES_PER_POINT = 6000.0  # rdc.geometry.tiled_mesh's tile budget: points per GB of memory_gb
 TILE_FILL = 0.7  # the largest tile against its budget (8 tiles of at most 0.93M points for 1.33M allowed)
 MEASURED_ON_CORES = 2
@@ -234,7 +237,8 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     cloud_points = sum(c["points"] or c["bytes"] / 30 for c in clouds)  # ~30 bytes a point without a header
     resolution = config.get("occlusion_mesh", {}).get("mesh_resolution_m") or 0.0
     area = sum(float(np.prod(sorted(c["extent"])[1:])) for c in clouds if c["extent"])
-    mesh_points = min(cloud_points, 3 * area / resolution ** 2) if area and resolution else cloud_points
+    mesh_points = FOOTPRINT_SHARE * (min(cloud_points, 3 * area / resolution ** 2) if area and resolution
+                                     else cloud_points)
     videos_px = [(v["frames"], v["width"] * v["height"], v["width"] / max(v["height"], 1)) for v in videos]
     photos_px = [(g["photos"], float(np.prod(g["size"])) if g["size"] else 0.0,
                   g["size"][0] / g["size"][1] if g["size"] else 1.0) for g in groups]
