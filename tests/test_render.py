@@ -68,6 +68,56 @@ def test_frustum_culling_never_drops_a_point_of_the_view():
         assert kept.mean() < 0.6  # and it does cull
 
 
+MODELS = [("SIMPLE_PINHOLE", [500.3, 320.1, 240.7]), ("PINHOLE", [500.3, 505.1, 320.1, 240.7]),
+          ("SIMPLE_RADIAL", [500.3, 320.1, 240.7, -0.031]), ("RADIAL", [500.3, 320.1, 240.7, -0.031, 0.0123]),
+          ("OPENCV", [500.3, 505.1, 320.1, 240.7, -0.031, 0.0123, 0.0011, -0.0007])]
+
+
+@pytest.mark.parametrize("model, params", MODELS)
+def test_the_one_pass_projection_is_colmaps_to_the_last_bit(model, params):
+    """rdc.geometry.frustum's projection of the common models against pycolmap's img_from_cam, and its
+    one-pass visibility against the path through pycolmap (points_in_view, img_from_cam, unoccluded):
+    the same points, pixels and depths, bit for bit."""
+    import pycolmap
+
+    from rdc.geometry.frustum import PROJECTED_MODELS, img_from_cam, points_in_view, unoccluded, visible_in_view
+    from rdc.geometry.poses import look_at
+
+    rng = np.random.default_rng(1)
+    camera_xyz = np.c_[rng.normal(0, 1, (200_000, 2)), rng.uniform(-1, 40, 200_000)]
+    camera_xyz[:3, 2] = [0.0, 2.2e-16, 1e-12]  # on and just past COLMAP's limit
+    colmap = pycolmap.Camera(model=model, width=640, height=480, params=params)
+    expected = np.asarray(colmap.img_from_cam(camera_xyz))
+    found = img_from_cam(camera_xyz, PROJECTED_MODELS[model], np.asarray(params, float))
+    assert np.array_equal(found, expected, equal_nan=True)
+
+    xyz = rng.uniform(-20, 20, (300_000, 3)).astype(np.float32)
+    rotation = look_at(np.array([0.0, -30.0, 5.0]), np.zeros(3))
+    translation = -rotation @ np.array([0.0, -30.0, 5.0])
+    occlusion = rng.uniform(20, 45, (480, 640)).astype(np.float32)
+    occlusion[rng.random((480, 640)) < 0.1] = 0.0  # no occluder there
+    for keep in (False, True):
+        index, points = points_in_view(xyz, rotation, translation, 0.05, 0.9)
+        slow = unoccluded(np.asarray(colmap.img_from_cam(points)), points[:, 2], index, occlusion, 0.01, keep)
+        fast = visible_in_view(xyz, rotation, translation, 0.05, 0.9, PROJECTED_MODELS[model],
+                               np.asarray(params, float), occlusion, 0.01, keep)
+        assert len(slow[0]) > 10_000 and all(np.array_equal(a, b) for a, b in zip(slow, fast))
+
+
+def test_the_depth_buffer_keeps_the_nearest_and_counts_every_point():
+    from rdc.geometry.frustum import count_into, nearest_into
+
+    rng = np.random.default_rng(2)
+    flat = rng.integers(0, 1000, 50_000)
+    z = rng.uniform(1, 50, 50_000).astype(np.float32)
+    depth, expected = np.full(1000, np.inf, np.float32), np.full(1000, np.inf, np.float32)
+    nearest_into(depth, flat, z)
+    np.minimum.at(expected, flat, z)
+    counts = np.zeros(1000, np.int32)
+    count_into(counts, flat)
+    assert np.array_equal(depth, expected) and np.array_equal(counts, np.bincount(flat, minlength=1000))
+
+
 def test_confidence_counts_points_and_measures_the_distance_to_silhouettes(synth_small, exact_renderer):
     seq = synth_small / "truth" / "flight_orbit"
     pose = read_poses_txt(seq / "cam_from_world.txt")[10]

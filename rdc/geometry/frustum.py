@@ -100,3 +100,84 @@ def unoccluded(pixels, depth, index, occlusion, threshold, keep_without_occluder
             out_depth[count] = depth[k]
             count += 1
     return out_index[:count], out_flat[:count], out_depth[:count]
+
+
+# COLMAP models projected here as pycolmap's img_from_cam does, to the last bit (tested): the other
+# models go through pycolmap.
+PROJECTED_MODELS = {"SIMPLE_PINHOLE": 0, "PINHOLE": 1, "SIMPLE_RADIAL": 2, "RADIAL": 3, "OPENCV": 4}
+
+
+@numba.njit(cache=True, inline="always")
+def _img_from_cam(x, y, w, kind, p):
+    """Pixel (col, row) of the camera-space point (x, y, w), w > 0, by COLMAP's formulas and in their order."""
+    if kind == 0:
+        return (p[0] * x) / w + p[1], (p[0] * y) / w + p[2]
+    if kind == 1:
+        return (p[0] * x) / w + p[2], (p[1] * y) / w + p[3]
+    u, v = x / w, y / w
+    u2, v2 = u * u, v * v
+    r2 = u2 + v2
+    if kind == 2 or kind == 3:
+        radial = p[3] * r2 if kind == 2 else p[3] * r2 + p[4] * r2 * r2
+        return p[0] * (u + u * radial) + p[1], p[0] * (v + v * radial) + p[2]
+    uv = u * v
+    radial = p[4] * r2 + p[5] * r2 * r2
+    du = u * radial + 2.0 * p[6] * uv + p[7] * (r2 + 2.0 * u2)
+    dv = v * radial + 2.0 * p[7] * uv + p[6] * (r2 + 2.0 * v2)
+    return p[0] * (u + du) + p[2], p[1] * (v + dv) + p[3]
+
+
+@numba.njit(cache=True)
+def img_from_cam(points, kind, params):
+    """(N, 2) pixels of camera-space points (NaN where z is not positive), as pycolmap's img_from_cam."""
+    out = np.empty((len(points), 2))
+    for i in range(len(points)):
+        if points[i, 2] >= 2.220446049250313e-16:
+            out[i, 0], out[i, 1] = _img_from_cam(points[i, 0], points[i, 1], points[i, 2], kind, params)
+        else:
+            out[i, 0] = out[i, 1] = np.nan
+    return out
+
+
+@numba.njit(cache=True)
+def visible_in_view(xyz, rotation, translation, min_depth, radius2, kind, params, occlusion, threshold,
+                    keep_without_occluder):
+    """points_in_view, the projection and unoccluded in one pass over `xyz` (no array of the chunk's
+    size but the results): (index, flat pixel, depth as float32) of the points in front of the camera,
+    inside the normalized radius, in the image and at most `threshold` behind its occlusion depth."""
+    height, width = occlusion.shape
+    out_index = np.empty(len(xyz), np.int64)
+    out_flat = np.empty(len(xyz), np.int64)
+    out_depth = np.empty(len(xyz), np.float32)
+    count = 0
+    for i in range(len(xyz)):
+        x = rotation[0, 0] * xyz[i, 0] + rotation[0, 1] * xyz[i, 1] + rotation[0, 2] * xyz[i, 2] + translation[0]
+        y = rotation[1, 0] * xyz[i, 0] + rotation[1, 1] * xyz[i, 1] + rotation[1, 2] * xyz[i, 2] + translation[1]
+        z = rotation[2, 0] * xyz[i, 0] + rotation[2, 1] * xyz[i, 1] + rotation[2, 2] * xyz[i, 2] + translation[2]
+        if not (z > min_depth and x * x + y * y <= radius2 * z * z):
+            continue
+        u, v = _img_from_cam(x, y, z, kind, params)
+        col, row = np.floor(u), np.floor(v)
+        if not (0 <= col < width and 0 <= row < height):
+            continue
+        occluder = occlusion[int(row), int(col)]
+        if (occluder <= 0 and keep_without_occluder) or (occluder > 0 and z <= occluder + threshold):
+            out_index[count], out_flat[count] = i, int(row) * width + int(col)
+            out_depth[count] = z
+            count += 1
+    return out_index[:count], out_flat[:count], out_depth[:count]
+
+
+@numba.njit(cache=True)
+def nearest_into(depth, flat, z):
+    """depth[flat] = min(depth[flat], z), repeated indices included (np.minimum.at, without its cost)."""
+    for k in range(len(flat)):
+        if z[k] < depth[flat[k]]:
+            depth[flat[k]] = z[k]
+
+
+@numba.njit(cache=True)
+def count_into(counts, flat):
+    """counts[flat] += 1 for every entry, repeated indices included (np.add.at)."""
+    for k in range(len(flat)):
+        counts[flat[k]] += 1

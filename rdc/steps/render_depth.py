@@ -40,7 +40,8 @@ from rdc.config import section_hash
 from rdc.executor import Setup
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.dense_depth import local_spacing, nearest_point_per_pixel, normals_and_noise, supported_surface
-from rdc.geometry.frustum import PointBlocks, points_in_view, unoccluded
+from rdc.geometry.frustum import (PROJECTED_MODELS, PointBlocks, count_into, nearest_into, points_in_view,
+                                  unoccluded, visible_in_view)
 from rdc.io.scan_poses import ScanPoses
 from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
 from rdc.step import Context, Step, unit_key
@@ -122,9 +123,9 @@ class FrameRenderer:
         depth = np.full(camera.width * camera.height, np.inf, np.float32)
         parts = []
         for index, flat, z in self._visible_parts(camera, cam_from_world, occlusion):
-            np.minimum.at(depth, flat, z)
+            nearest_into(depth, flat, z)
             if counts is not None:
-                np.add.at(counts.reshape(-1), flat, 1)
+                count_into(counts.reshape(-1), flat)
             if with_owner:
                 parts.append((index, flat, z))
         owner = None
@@ -151,10 +152,15 @@ class FrameRenderer:
 
     def _visible_points(self, xyz, camera, cam_from_world, occlusion, radius2):
         """Index, flat pixel index and depth of the points of `xyz` the occlusion geometry does not hide."""
-        index, points = points_in_view(xyz, np.ascontiguousarray(cam_from_world[:, :3], np.float64),
-                                       np.ascontiguousarray(cam_from_world[:, 3], np.float64), MIN_DEPTH_M, radius2)
-        pixels = camera.project(points)
-        return unoccluded(pixels, points[:, 2], index, np.ascontiguousarray(occlusion, np.float32), self.threshold,
+        rotation = np.ascontiguousarray(cam_from_world[:, :3], np.float64)
+        translation = np.ascontiguousarray(cam_from_world[:, 3], np.float64)
+        occlusion = np.ascontiguousarray(occlusion, np.float32)
+        if camera.model in PROJECTED_MODELS:  # one pass: the same points, pixels and depths as below
+            return visible_in_view(xyz, rotation, translation, MIN_DEPTH_M, radius2, PROJECTED_MODELS[camera.model],
+                                   np.asarray(camera.params, np.float64), occlusion, self.threshold,
+                                   self.keep_without_occluder)
+        index, points = points_in_view(xyz, rotation, translation, MIN_DEPTH_M, radius2)
+        return unoccluded(camera.project(points), points[:, 2], index, occlusion, self.threshold,
                           self.keep_without_occluder)
 
     def behind_visible_points(self, depth: np.ndarray) -> np.ndarray:
