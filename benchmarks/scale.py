@@ -302,13 +302,10 @@ def projection_rows(points: dict, sizes: list[int], frames: dict | None) -> list
                      "s per k frames", exponent, setup + PAPER_FRAMES * per_frame,
                      setup + PAPER_FRAMES * per_frame / PAPER_WORKERS))
     if frames:
-        longer = frames[max(frames)]
         rate = {n: row["localize_s"] / max(row["sequential"], 1) for n, row in sorted(frames.items())}
         per_frame = rate[max(frames)]
         rows.append(("localize_videos", [v * 1e3 for v in rate.values()], "s per k frames", 1.0,
                      PAPER_FRAMES * per_frame, PAPER_FRAMES * per_frame / PAPER_WORKERS))
-        rows.append(("sfm (sampled frames: not the video's length)", [row["sfm_s"] for row in frames.values()],
-                     "s per run", 0.0, longer["sfm_s"], longer["sfm_s"]))
     return rows
 
 
@@ -319,7 +316,9 @@ def print_projection(points: dict, sizes: list[int], frames: dict | None) -> Non
     small, large = sorted(sizes)
     print(f"\nthe paper's case ({PAPER_POINTS / 1e6:.0f}M points, {PAPER_FRAMES:,} frames of 640x480), projected "
           f"from rates at {small / 1e6:g}M and {large / 1e6:g}M points"
-          + (f" and {min(frames)} / {max(frames)} frames per video" if frames else "") + " on this machine:")
+          + (f" and {min(frames)} / {max(frames)} frames per video" if frames else "") + " on this machine (the two "
+          "sizes are one site at two densities: a frame of the denser sees more points; a larger site at the same "
+          "density keeps the per-frame costs, and its mesh grows with its area):")
     print(f"{'stage':<45} {'rate at the two sizes':>30} {'exponent':>9} {'1 machine':>11} "
           f"{f'{PAPER_WORKERS} workers':>11}")
     for stage, rates, unit, exponent, one, many in rows:
@@ -327,7 +326,7 @@ def print_projection(points: dict, sizes: list[int], frames: dict | None) -> Non
         print(f"{stage:<45} {text:>30} {exponent:>9.2f} {one / 3600:>10.2f}h {many / 3600:>10.2f}h")
     one, many = sum(r[4] for r in rows), sum(r[5] for r in rows)
     print(f"{'the stages above':<45} {'':>30} {'':>9} {one / 3600:>10.2f}h {many / 3600:>10.2f}h "
-          f"(not counted: photos, export, flow)")
+          f"(not counted: the SfM of the sampled frames, the photos, export, flow)")
     for step in STEPS:
         if (small, step) in points and (large, step) in points:
             gb = [points[n, step]["peak_rss_gb"] for n in (small, large)]

@@ -124,7 +124,7 @@ def _print_run_summary(pipeline, page: Path | None, estimate: dict) -> None:
     if estimate and pipeline.measured:  # what the run took beside what rdc check said it would
         table = text_table(against_estimate(pipeline.measured, estimate))
         print(f"against rdc check's estimates (on {estimate['cores']} cores):\n{table}")
-        log.info(f"the steps that ran against rdc check's estimates:\n{table}")
+        log.debug(f"the steps that ran against rdc check's estimates:\n{table}")  # the log file's copy
     print(text_table([("report", str(page) if page else "not written (see the log)"),
                       ("log", str(log_file_path() or "none"))]))
 

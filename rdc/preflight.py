@@ -25,8 +25,9 @@ log = logging.getLogger("rdc.check")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 GB = 1e9
 
-# Costs measured on the `small` synthetic scene (`rdc run`, 2 cores shared with other jobs, 148 frames
-# of 640x480, a 200k-point scan, 126k mesh points; docs/guide.md, "What a 4K video costs"). They scale
+# Costs measured on the `small` synthetic scene (`rdc run` on 2 idle cores, 148 frames of 640x480, a
+# 200k-point scan; docs/guide.md, "What a 4K video costs"; the times per second were 1.5-4x these on
+# cores shared with two other jobs, the first measurement). They scale
 # with the pixels each step works on: SIFT at most sfm.max_image_size, the registration's renders at
 # most 1024 px, the depth maps and the export at full size.
 COST = {
@@ -39,17 +40,18 @@ COST = {
     "cloud_bytes_per_point": 60.0,      # prepare_lidar's float32 copies (+ colours, normals)
     "process_bytes": 0.5e9,             # rdc's own process with its libraries loaded, before any data
     "memory_bytes_per_cloud_point": 150.0,   # prepare_lidar: chunks, cleaning (10M points 1.98 GB, 20M 3.5 GB)
-    "sfm_s_per_image_mpx": 8.0,         # SIFT + exhaustive matching + mapping, per sampled image
-    "localize_s_per_frame_mpx": 1.65,   # extraction + matching + PnP of a video frame
-    "register_s_per_photo_mpx": 14.0,   # register_lidar: a verified photo's render + matching
-    "render_s_per_frame_mpx": 1.2,      # occlusion + ground-truth depth of a frame
-    "export_s_per_frame_mpx": 0.45,     # copies, the visualization video
-    "flow_s_per_pair_mpx": 0.08,        # render_flow, per frame pair and megapixel (118 pairs in 2.8 s)
+    "sfm_s_per_image_mpx": 3.3,         # SIFT + exhaustive matching + mapping, per sampled image
+    "localize_s_per_frame_mpx": 1.14,   # extraction + matching + PnP of a video frame
+    "register_s_per_photo_mpx": 6.1,    # register_lidar: a verified photo's render + matching
+    "render_s_per_frame_mpx": 0.30,     # occlusion + ground-truth depth of a frame
+    "export_s_per_frame_mpx": 0.32,     # copies, the visualization video
+    "flow_s_per_pair_mpx": 0.09,        # render_flow, per frame pair and megapixel (118 pairs in 3.4 s)
     "mesh_s_per_point": 1.1e-4,         # occlusion mesh (benchmarks/scale.py, large preset: 6.7M mesh points 760 s)
     # The scan-sized parts, per cloud point (benchmarks/scale.py, large preset, 2 idle cores):
     "prepare_s_per_point": 7.2e-6,      # prepare_lidar: read, clean, write (20M points 144 s)
     "register_s_per_point": 6.2e-6,     # register_lidar's ICP target: voxels, normals, ICP (20M points 124 s)
     "register_bytes_per_point": 175.0,  # its peak (20M points 4.0 GB)
+    "register_photos_bytes": 0.45e9,    # its photos' renders and features (the small scene's step: 0.97 GB)
     "mesh_base_bytes_per_point": 280.0,  # occlusion mesh: points, rays, normals of the whole mesh input
     "mesh_cut_bytes_per_point": 3000.0,  # Delaunay + graph cut of a tile, per tile point (1.23M points in one
                                          # 4.47 GB, 6.74M points in tiles of <= 0.93M 5.22 GB)
@@ -264,7 +266,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
             + cloud_points * COST["cloud_bytes_per_point"])
     steps_gb = {name: (COST["process_bytes"] + data) / GB for name, data in {
         "prepare_lidar": cloud_points * COST["memory_bytes_per_cloud_point"],
-        "register_lidar": cloud_points * COST["register_bytes_per_point"],
+        "register_lidar": cloud_points * COST["register_bytes_per_point"] + COST["register_photos_bytes"],
         "occlusion_mesh": _mesh_bytes(mesh_points, config.get("occlusion_mesh", {}))}.items()}
     memory = max(steps_gb.values()) * GB
     cores = os.cpu_count() or 1
