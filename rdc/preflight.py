@@ -373,15 +373,18 @@ def preflight(config: dict, quiet: bool = False) -> Report:
                    f"({human(sum(v['frames'] for v in videos))} frames)")
     report.sections.append((f"estimates for this machine ({e['cores']} cores, {e['memory_total_gb']:.0f} GB)", [
         f"disk: {e['disk_gb']:.1f} GB (workspace + output; {e['free_gb']:.0f} GB free)",
-        f"memory: {e['memory_gb']:.1f} GB at the peak (occlusion mesh of ~{human(e['mesh_points'])} points; "
-        f"{e['memory_available_gb']:.0f} GB available)",
+        f"memory: {e['memory_gb']:.1f} GB at the peak ({max(e['steps_gb'], key=e['steps_gb'].get)}; the occlusion "
+        f"mesh of ~{human(e['mesh_points'])} points; {e['memory_available_gb']:.0f} GB available)",
         f"time: about {duration(e['time_s'])} for a full run"]))
     if e["disk_gb"] > e["free_gb"]:
         report.errors.append(f"the run needs about {e['disk_gb']:.0f} GB and {config['workspace']} has "
                              f"{e['free_gb']:.0f} GB free: free space, or set export.output_width")
     if e["memory_total_gb"] and e["memory_gb"] > e["memory_available_gb"]:
-        report.warnings.append(f"the occlusion mesh may need {e['memory_gb']:.0f} GB, more than the "
-                               f"{e['memory_available_gb']:.0f} GB available: raise occlusion_mesh.mesh_resolution_m")
+        step = max(e["steps_gb"], key=e["steps_gb"].get)
+        remedy = ("lower occlusion_mesh.memory_gb (smaller tiles) or raise occlusion_mesh.mesh_resolution_m"
+                  if step == "occlusion_mesh" else "thin the scan (prepare_lidar.voxel_size_m): it holds the whole cloud")
+        report.warnings.append(f"{step} may need {e['memory_gb']:.0f} GB, more than the "
+                               f"{e['memory_available_gb']:.0f} GB available: {remedy}")
     if quiet:
         log.info(report.summary())
         for warning in report.warnings:

@@ -120,3 +120,24 @@ def test_a_partial_read_digest_is_imported_from_where_it_is_defined(tmp_path):
     assert heavy_modules_loaded_by("from rdc.steps.catalog import light_steps\n"
                                    "sfm = next(s for s in light_steps() if s.name == 'sfm')\n"
                                    f"sfm.partial_reads[0][1]({str(tmp_path)!r})") == []
+
+
+def test_check_names_the_step_whose_memory_the_machine_lacks(tmp_path):
+    """A scan too large for this machine's memory (a PLY header of 200M points: rdc check reads headers
+    only): the peak is a step that holds the whole cloud, not the mesh, which its budget bounds; the
+    warning names that step and what to do."""
+    from rdc.preflight import memory_bytes
+
+    (tmp_path / "input" / "Lidar").mkdir(parents=True)
+    (tmp_path / "input" / "Lidar" / "scan.ply").write_text(
+        "ply\nformat binary_little_endian 1.0\nelement vertex 200000000\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n")
+    config = tmp_path / "scene.yaml"
+    config.write_text("input: input\n")
+    result = rdc("check", "--config", str(config))
+    assert result.returncode == 0, result.stderr
+    peak = next(line for line in result.stdout.splitlines() if line.strip().startswith("memory:"))
+    assert "(register_lidar;" in peak  # 175 bytes a point beside the mesh's 8 GB tile budget
+    if memory_bytes()[1] < 30e9:
+        warning = next(line for line in result.stdout.splitlines() if "may need" in line)
+        assert warning.startswith("warning: register_lidar may need") and "prepare_lidar.voxel_size_m" in warning
