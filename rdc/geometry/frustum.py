@@ -57,6 +57,15 @@ class PointBlocks:
             yield slice(start, end)
 
 
+@numba.njit(cache=True, inline="always")
+def _to_camera(xyz, i, rotation, translation):
+    """Camera coordinates (float64) of point i."""
+    x = rotation[0, 0] * xyz[i, 0] + rotation[0, 1] * xyz[i, 1] + rotation[0, 2] * xyz[i, 2] + translation[0]
+    y = rotation[1, 0] * xyz[i, 0] + rotation[1, 1] * xyz[i, 1] + rotation[1, 2] * xyz[i, 2] + translation[1]
+    z = rotation[2, 0] * xyz[i, 0] + rotation[2, 1] * xyz[i, 1] + rotation[2, 2] * xyz[i, 2] + translation[2]
+    return x, y, z
+
+
 @numba.njit(cache=True)
 def points_in_view(xyz, rotation, translation, min_depth, radius2):
     """Indices and camera coordinates (float64) of the points in front of the camera (z > min_depth)
@@ -64,19 +73,14 @@ def points_in_view(xyz, rotation, translation, min_depth, radius2):
     count = 0
     index = np.empty(len(xyz), np.int64)
     for i in range(len(xyz)):
-        x = rotation[0, 0] * xyz[i, 0] + rotation[0, 1] * xyz[i, 1] + rotation[0, 2] * xyz[i, 2] + translation[0]
-        y = rotation[1, 0] * xyz[i, 0] + rotation[1, 1] * xyz[i, 1] + rotation[1, 2] * xyz[i, 2] + translation[1]
-        z = rotation[2, 0] * xyz[i, 0] + rotation[2, 1] * xyz[i, 1] + rotation[2, 2] * xyz[i, 2] + translation[2]
+        x, y, z = _to_camera(xyz, i, rotation, translation)
         if z > min_depth and x * x + y * y <= radius2 * z * z:
             index[count] = i
             count += 1
     index = index[:count]
     cam = np.empty((count, 3))
     for k in range(count):
-        i = index[k]
-        for row in range(3):
-            cam[k, row] = (rotation[row, 0] * xyz[i, 0] + rotation[row, 1] * xyz[i, 1]
-                           + rotation[row, 2] * xyz[i, 2] + translation[row])
+        cam[k, 0], cam[k, 1], cam[k, 2] = _to_camera(xyz, index[k], rotation, translation)
     return index, cam
 
 
@@ -151,12 +155,11 @@ def visible_in_view(xyz, rotation, translation, min_depth, radius2, kind, params
     out_depth = np.empty(len(xyz), np.float32)
     count = 0
     for i in range(len(xyz)):
-        x = rotation[0, 0] * xyz[i, 0] + rotation[0, 1] * xyz[i, 1] + rotation[0, 2] * xyz[i, 2] + translation[0]
-        y = rotation[1, 0] * xyz[i, 0] + rotation[1, 1] * xyz[i, 1] + rotation[1, 2] * xyz[i, 2] + translation[1]
-        z = rotation[2, 0] * xyz[i, 0] + rotation[2, 1] * xyz[i, 1] + rotation[2, 2] * xyz[i, 2] + translation[2]
+        x, y, z = _to_camera(xyz, i, rotation, translation)
         if not (z > min_depth and x * x + y * y <= radius2 * z * z):
             continue
         u, v = _img_from_cam(x, y, z, kind, params)
+        # unoccluded's test, written out: as a helper returning a pixel or -1 the loop ran 30 % slower
         col, row = np.floor(u), np.floor(v)
         if not (0 <= col < width and 0 <= row < height):
             continue
