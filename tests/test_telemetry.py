@@ -109,6 +109,22 @@ def test_gpx_without_a_start_time_is_one_line_error(tmp_path):
         convert("gpx", gpx, frames=3, fps=2.0)
 
 
+def test_a_missing_telemetry_or_video_file_is_one_line_error_without_a_crash_log(tmp_path):
+    import subprocess
+    import sys
+
+    from one_line import assert_one_line_error
+
+    gpx = tmp_path / "track.gpx"
+    gpx.write_text(GPX)
+    for args, named in ((["--from", "gpx", str(tmp_path / "missing.gpx"), "--frames", "2", "--fps", "1"], "missing.gpx"),
+                        (["--from", "gpx", str(gpx), "--video", str(tmp_path / "gone.mp4")], "gone.mp4")):
+        result = subprocess.run([sys.executable, "-m", "rdc.cli", "metadata", *args], capture_output=True, text=True)
+        assert_one_line_error(result, named)
+        assert "full trace" not in result.stderr  # the user's mistake, not a crash
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["track.gpx"]
+
+
 def test_csv_with_a_column_map_and_read_back_by_prepare_videos(tmp_path):
     log_csv = tmp_path / "flight.csv"
     log_csv.write_text(LOGGER_CSV)

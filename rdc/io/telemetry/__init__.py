@@ -158,6 +158,9 @@ def convert(kind: str, telemetry: Path, video: Path | None = None, out: Path | N
 
     if video is None and (frames is None or fps is None):
         raise UserError("rdc metadata: give --video, or --frames and --fps")
+    for given, what in ((telemetry, "telemetry"), (video, "video")):
+        if given is not None and not Path(given).is_file():
+            raise UserError(f"{given}: no such {what} file")
     info = probe(Path(video)) if video is not None else {"frames": frames, "fps": fps}
     track = reader(kind)(Path(telemetry), **options)
     start_s = parse_time_s(start) if start else (video_start_time_s(Path(video)) if video and track.absolute else None)
