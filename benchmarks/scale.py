@@ -345,7 +345,9 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/rdc_scale"), help="workspaces of the memory part")
     parser.add_argument("--points", type=int, nargs="+", default=[2_000_000, 20_000_000])
     parser.add_argument("--frames", type=int, default=20, help="frames part: N, the short videos' frames (the long "
-                        "ones have 10N)")
+                        "ones have FACTOR x N)")
+    parser.add_argument("--frames-factor", type=int, default=10, help="frames part: the long videos' frames over the "
+                        "short ones' (2: t(2N) / t(N))")
     parser.add_argument("--chunk-frames", type=int, default=50, help="frames and dask parts: frames per "
                         "localization chunk (prepare_videos.max_sequence_length), the units Dask spreads")
     parser.add_argument("--one", choices=STEPS, help=argparse.SUPPRESS)
@@ -363,9 +365,9 @@ def main() -> None:
 
         root = args.work / "frames"
         if "frames" in parts:
-            large, frames = frames_part(root, args.frames, args.chunk_frames)
+            large, frames = frames_part(root, args.frames, args.chunk_frames, args.frames_factor)
         else:
-            large = _scene(root, 10 * args.frames, args.chunk_frames)
+            large = _scene(root, args.frames_factor * args.frames, args.chunk_frames)
             _run_until_render(large)
         if "dask" in parts:
             dask_part(large)

@@ -80,10 +80,10 @@ def _rerun_alone(config_path: Path, step: str, artifact: str, executor: dict) ->
     _run(config_path, executor, only=step)
 
 
-def frames_part(root: Path, n: int, chunk_frames: int) -> tuple[Path, dict]:
-    """The 10N scene's config and, per frames per video, each step's seconds and frames."""
-    rows = {}
-    for frames in (n, 10 * n):
+def frames_part(root: Path, n: int, chunk_frames: int, factor: int = 10) -> tuple[Path, dict]:
+    """The `factor`N scene's config and, per frames per video, each step's seconds and frames."""
+    rows, big = {}, factor * n
+    for frames in (n, big):
         config_path = _scene(root, frames, chunk_frames)
         _run(config_path, until="render_depth")
         workspace = config_path.parent / "workspace"
@@ -93,28 +93,28 @@ def frames_part(root: Path, n: int, chunk_frames: int) -> tuple[Path, dict]:
         rows[frames] = dict(localize_s=_wall(workspace, "localize_videos"), localized=localized,
                             sequential=_sequential_frames(workspace), sfm_s=_wall(workspace, "sfm"),
                             render_s=_wall(workspace, "render_depth"), rendered=rendered)
-    print(f"\nper-frame cost at N = {n} and 10N = {10 * n} frames per video (local executor):")
+    print(f"\nper-frame cost at N = {n} and {factor}N = {big} frames per video (local executor):")
     print(f"{'frames/video':>12} {'localize s':>11} {'frames':>7} {'s/frame':>8} {'render s':>9} {'frames':>7} "
           f"{'s/frame':>8}")
     for frames, row in rows.items():
         print(f"{frames:>12} {row['localize_s']:>11.1f} {row['localized']:>7} {row['localize_s'] / row['localized']:>8.3f} "
               f"{row['render_s']:>9.1f} {row['rendered']:>7} {row['render_s'] / row['rendered']:>8.3f}")
-    small, large = rows[n], rows[10 * n]
+    small, large = rows[n], rows[big]
     for frames, row in rows.items():
         print(f"{frames:>12} frames/video: {row['sequential']} frames localized by the step itself "
               f"({row['localize_s'] / max(row['sequential'], 1):.3f} s each, failures included), the others by "
               f"the SfM ({row['sfm_s']:.1f} s)")
     ratio = large["localize_s"] / small["localize_s"]
     if small["sequential"] and large["sequential"]:
-        print(f"localize, per frame the step localizes: 10N {ratio / (large['sequential'] / small['sequential']):.2f}x N; "
-              f"SfM + localize: 10N took {(large['sfm_s'] + large['localize_s']) / (small['sfm_s'] + small['localize_s']):.2f}x "
+        print(f"localize, per frame the step localizes: {factor}N {ratio / (large['sequential'] / small['sequential']):.2f}x N; "
+              f"SfM + localize: {factor}N took {(large['sfm_s'] + large['localize_s']) / (small['sfm_s'] + small['localize_s']):.2f}x "
               f"the time of N for {large['localized'] / small['localized']:.2f}x the frames")
     for step, count in (("localize", "localized"), ("render", "rendered")):
         ratio = large[f"{step}_s"] / small[f"{step}_s"]
         frames_ratio = large[count] / small[count]
-        print(f"{step}: 10N took {ratio:.2f}x the time of N for {frames_ratio:.2f}x the frames "
-              f"(per frame {ratio / frames_ratio:.2f}x; goal: 10N <= 11x N)")
-    return _scene(root, 10 * n, chunk_frames), rows
+        print(f"{step}: {factor}N took {ratio:.2f}x the time of N for {frames_ratio:.2f}x the frames "
+              f"(per frame {ratio / frames_ratio:.2f}x; goal: {factor}N <= {1.1 * factor:g}x N)")
+    return _scene(root, big, chunk_frames), rows
 
 
 def dask_part(config_path: Path) -> None:

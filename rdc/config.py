@@ -144,6 +144,8 @@ SCHEMA: dict[str, Any] = {
                                   min=5),
         "refine_principal_point": _opt(True, bool, "include the principal point in that refinement"),
         "keep_database": _opt(False, bool, "keep the localization database (large) for inspection"),
+        "workers": _opt(0, int, "video chunks (prepare_videos.max_sequence_length frames) localized in parallel "
+                        "processes (0: one per core); each chunk's poses are the same whatever the count", min=0),
     },
     "register_lidar": {
         "manual_matrix": _opt(None, str, "a 4x4 text file (CloudCompare) or MeshLab .mlp taking the "

@@ -304,12 +304,12 @@ def sequential_pass(ctx, table, reconstruction, database_path, camera, poses, ob
                        anchors.frame.to_numpy(), anchors.image.to_numpy(), ctx.section, ctx.config["sfm"],
                        peak_threshold)
              for chunk, rows in todo.groupby("chunk")]
-    setup = Setup(open_model, (str(model_dir), str(database_path)), token=f"localize-{work}")
+    setup = Setup(open_model, (str(model_dir), str(database_path)))  # its own token: never a stale model
     pending = [u for u in units if not (u.folder / "rows.csv").is_file()]
     if len(pending) < len(units):
         log.info(f"{table.sequence.iloc[0]}: {len(units) - len(pending)} of {len(units)} chunks kept from an "
                  "earlier run")
-    done = ctx.executor.map(localize_chunk, pending, setup)
+    done = ctx.executor.map(localize_chunk, pending, setup, ctx.section["workers"])
     for _ in ctx.progress(done, f"localizing {table.sequence.iloc[0]}", total=len(pending), unit="chunk"):
         pass
     rows = []
