@@ -104,6 +104,31 @@ def test_the_one_pass_projection_is_colmaps_to_the_last_bit(model, params):
         assert len(slow[0]) > 10_000 and all(np.array_equal(a, b) for a, b in zip(slow, fast))
 
 
+@pytest.mark.parametrize("model, params", MODELS)
+def test_the_views_of_the_scan_project_in_one_pass_as_through_pycolmap(model, params):
+    """The scan rendered for the photos (rdc.geometry.scan_view: what register_lidar poses every image
+    against) projects its points in one pass (frustum.pixels_in_image): the same points, pixels and
+    depths as the camera transform, pycolmap's img_from_cam and the image bounds in numpy."""
+    import pycolmap
+
+    from rdc.geometry import scan_view
+    from rdc.geometry.camera import CameraModel
+    from rdc.geometry.frustum import points_in_view
+    from rdc.geometry.poses import look_at
+
+    rng = np.random.default_rng(2)
+    xyz = np.r_[rng.uniform(-20, 20, (300_000, 3)), [[0.0, -29.9995, 5.0]]]  # one point just inside the near limit
+    rotation = look_at(np.array([0.0, -30.0, 5.0]), np.zeros(3))
+    pose = np.c_[rotation, -rotation @ np.array([0.0, -30.0, 5.0])]
+    index, points = points_in_view(xyz, rotation, pose[:, 3], scan_view.MIN_DEPTH_M, np.inf)
+    pixels = np.asarray(pycolmap.Camera(model=model, width=640, height=480, params=params).img_from_cam(points))
+    inside = (pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < 640) & (pixels[:, 1] < 480)
+    expected = (pixels[inside, 0].astype(np.int64), pixels[inside, 1].astype(np.int64),
+                points[inside, 2].astype(np.float32), index[inside])
+    found = scan_view._in_image(xyz, CameraModel(model, 640, 480, tuple(params)), pose)
+    assert inside.sum() > 50_000 and all(np.array_equal(a, b) for a, b in zip(found, expected))
+
+
 def test_the_depth_buffer_keeps_the_nearest_and_counts_every_point():
     from rdc.geometry.frustum import count_into, nearest_into
 

@@ -172,6 +172,33 @@ def visible_in_view(xyz, rotation, translation, min_depth, radius2, kind, params
 
 
 @numba.njit(cache=True)
+def pixels_in_image(xyz, rotation, translation, min_depth, kind, params, width, height):
+    """(index, column, row, depth as float32) of the points in front of the camera (z > min_depth)
+    whose pixel (floored) lies in the image: one pass to count, one to fill, so that a scan of
+    20M points needs no array of its size (a view of it then costs 0.1 s, not 2 s)."""
+    count = 0
+    for i in range(len(xyz)):
+        x, y, z = _to_camera(xyz, i, rotation, translation)
+        if z > min_depth:
+            u, v = _img_from_cam(x, y, z, kind, params)
+            if 0 <= u < width and 0 <= v < height:
+                count += 1
+    index = np.empty(count, np.int64)
+    columns = np.empty(count, np.int64)
+    rows = np.empty(count, np.int64)
+    depth = np.empty(count, np.float32)
+    k = 0
+    for i in range(len(xyz)):
+        x, y, z = _to_camera(xyz, i, rotation, translation)
+        if z > min_depth:
+            u, v = _img_from_cam(x, y, z, kind, params)
+            if 0 <= u < width and 0 <= v < height:
+                index[k], columns[k], rows[k], depth[k] = i, int(u), int(v), z
+                k += 1
+    return index, columns, rows, depth
+
+
+@numba.njit(cache=True)
 def nearest_into(depth, flat, z):
     """depth[flat] = min(depth[flat], z), repeated indices included (np.minimum.at, without its cost)."""
     for k in range(len(flat)):

@@ -13,6 +13,7 @@ import numba
 import numpy as np
 
 from rdc.geometry.camera import CameraModel
+from rdc.geometry.frustum import PROJECTED_MODELS, pixels_in_image
 
 
 @dataclass
@@ -86,24 +87,40 @@ def splat_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: 
     return int(np.clip(np.ceil(0.5 * focal_px * spacing_m / max(depth_m, 1e-6)), 0, max_radius))
 
 
-def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
-             leak_ratio: float, leak_window_factor: int = 2, smooth_only: bool = False):
-    """(depth (H, W), index into xyz of the point seen at each pixel or -1, splat radius)."""
-    rotation, translation = cam_from_world[:, :3], cam_from_world[:, 3]
+MIN_DEPTH_M = 1e-3
+
+
+def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray):
+    """(columns, rows, depth float32, index into xyz) of the points in front of the camera whose
+    pixel lies in the image: in one numba pass for the models it projects as pycolmap does."""
+    rotation = np.ascontiguousarray(cam_from_world[:, :3], np.float64)
+    translation = np.ascontiguousarray(cam_from_world[:, 3], np.float64)
+    if camera.model in PROJECTED_MODELS:
+        index, columns, rows, depth = pixels_in_image(xyz, rotation, translation, MIN_DEPTH_M,
+                                                      PROJECTED_MODELS[camera.model],
+                                                      np.asarray(camera.params, np.float64), camera.width, camera.height)
+        return columns, rows, depth, index
     points_cam = xyz @ rotation.T + translation
-    front = np.flatnonzero(points_cam[:, 2] > 1e-3)
+    front = np.flatnonzero(points_cam[:, 2] > MIN_DEPTH_M)
     pixels = camera.project(points_cam[front]) if len(front) else np.zeros((0, 2))
     inside = ((pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < camera.width)
               & (pixels[:, 1] < camera.height))
-    pixels, depth, index = pixels[inside], points_cam[front[inside], 2], front[inside]
+    pixels, index = pixels[inside], front[inside]
+    return (pixels[:, 0].astype(np.int64), pixels[:, 1].astype(np.int64), points_cam[index, 2].astype(np.float32),
+            index)
+
+
+def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
+             leak_ratio: float, leak_window_factor: int = 2, smooth_only: bool = False):
+    """(depth (H, W), index into xyz of the point seen at each pixel or -1, splat radius)."""
+    columns, rows, depth, index = _in_image(xyz, camera, cam_from_world)
     zbuffer = np.full((camera.height, camera.width), np.inf, np.float32)
     winner = np.full((camera.height, camera.width), -1, np.int64)
     radius = 0
     if len(depth):
         focal = float(camera.calibration_matrix()[0, 0])
         radius = splat_radius(spacing_m, focal, float(np.median(depth)))
-        _splat(pixels[:, 0].astype(np.int64), pixels[:, 1].astype(np.int64), depth.astype(np.float32),
-               radius, camera.width, camera.height, zbuffer, winner)
+        _splat(columns, rows, depth, radius, camera.width, camera.height, zbuffer, winner)
         window = leak_window_factor * (radius + 1) + 3
         nearest = cv2.erode(zbuffer, np.ones((window, window), np.uint8))
         with np.errstate(invalid="ignore"):
