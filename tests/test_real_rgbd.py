@@ -208,7 +208,8 @@ def test_a_weak_similarity_is_refitted_to_the_images_confirmed_alone(icl_run):
     from scipy.spatial.transform import Rotation
 
     from rdc.geometry.image_poses import ImagePose
-    from rdc.steps.register_lidar import images_carry, refit_to_images
+    from rdc.geometry.image_poses import carry_a_weak_similarity as images_carry
+    from rdc.steps.register_lidar import refit_to_images
 
     root, _, _ = icl_run
     ws = root / "workspace"

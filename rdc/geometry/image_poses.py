@@ -269,6 +269,11 @@ def summary(poses: list[ImagePose]) -> dict:
             "without_evidence": {p.name: p.reason for p in poses if p.status == "no evidence"}}
 
 
+def carry_a_weak_similarity(summary: dict, options: dict) -> bool:
+    """Whether the images confirmed on their own are enough to go on when the similarity is weak."""
+    return summary["confirmed"] >= max(options["min_photos"], options["min_share"] * summary["images"])
+
+
 def contradicted(confirmed: list[ImagePose]) -> bool:
     """Whether the scan contradicts the SfM model: at least three, and half, of the confirmed images
     are posed clearly better by the scan than where the model (through the similarity) puts them."""

@@ -69,72 +69,28 @@ def run(ctx: Context) -> None:
     if len(source_xyz) < 20:
         raise UserError(f"the reconstruction has {len(source_xyz)} reliable points: too few to register")
     manual = read_manual_matrix(Path(section["manual_matrix"])) if section["manual_matrix"] else None
-    cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
-    spacing = json.loads((ctx.read("lidar") / "summary.json").read_text())["median_spacing_m"]
-    # the ICP: a voxel subsample, full resolution near the reconstruction at the end; the photos: cloud.xyz
-    target = registration_target(cloud.xyz, spacing, section["icp_voxel_factor"] * section["final_distance_m"])
-    appearance = scan_appearance(cloud)
-    scan = (cloud.xyz, appearance, spacing) if appearance is not None else None
+    cloud, spacing, target, scan = read_scan(ctx)
     photos = load_photos(ctx.workspace.root, reconstruction, section["verify_photos"], ctx.progress) \
         if scan is not None else {}
     options = image_options(section)
     report = {"georegistered": georegistered, "photos_checked": len(photos)}
+
     fitted = section["refine"] or manual is None
-    if manual is not None:
-        report["method"] = "manual" + (" + refinement" if section["refine"] else " (as given)")
-        log.info(f"manual registration from {section['manual_matrix']}" + (", refined" if section["refine"] else ""))
-        results = refine(source_xyz, target, manual, section, spacing, photos, scan, options, report, ctx.progress) \
-            if section["refine"] else {"as given": manual}
-    else:
-        if georegistered:
-            init = np.eye(4)
-            report["method"] = "gps + refinement"
-        else:
-            log.info("no georegistration: searching the registration globally")
-            try:
-                init, report["global_search"] = global_registration(
-                    source_xyz, camera_ups(reconstruction, source_xyz), target, section, spacing, photos, scan, options)
-                report["method"] = "global + refinement"
-            except SearchFailed as failure:
-                init = similarity_from_scanner_views(ctx, photos, scan, cloud.sensor, options)
-                if init is None:
-                    tried = write_failed_search(ctx, failure.tried)
-                    raise UserError(f"{failure}, nor do the photos posed from where the scanner stood; what was "
-                                    f"tried is in {tried}: give register_lidar.manual_matrix (a 4x4 text file or a "
-                                    "MeshLab .mlp)") from None
-                report["method"] = "photos against the scan + refinement"
-                report["global_search_failed"] = str(failure)
-        results = refine(source_xyz, target, init, section, spacing, photos, scan, options, report, ctx.progress)
-        for method, transform in list(results.items()):
-            scale = Sim3.from_matrix(transform).scale
-            if georegistered and abs(np.log(scale)) > np.log(1 + section["max_scale_change"]):
-                if len(results) == 1:
-                    raise UserError(f"ICP diverged: the scale ran away to {scale:.4f} from the georegistered 1.0 "
-                                    f"(more than {section['max_scale_change']:.0%}); give register_lidar.manual_matrix")
-                del results[method]
+    results = candidate_similarities(ctx, reconstruction, source_xyz, target, spacing, photos, scan, cloud.sensor,
+                                     options, manual, report)
     chosen, transform, verdict, photo_rows, alternatives = choose(results, photos, scan, fitted, options)
-    report["refinement_chosen"] = chosen
-    report["refinement_verdicts"] = alternatives
+    report.update(refinement_chosen=chosen, refinement_verdicts=alternatives)
     margin = report.get("global_search", {}).get("margin")
     if margin is not None and margin < section["global_min_margin"]:
         verdict["status"] = "weak"
         verdict["reasons"].append(f"a different registration explains the photos almost as well (margin "
                                   f"{margin:.0%} < {section['global_min_margin']:.0%})")
-    images = pose_images(ctx, reconstruction, scan, Sim3.from_matrix(transform), options, photos) \
-        if section["image_poses"] and scan is not None and fitted else None
-    if images is not None:
-        report["images"] = image_poses.summary(images)
-        report["images"]["carry_a_weak_similarity"] = images_carry(report["images"], options)
-        if verdict["status"] != "strong" and report["images"]["carry_a_weak_similarity"]:
-            transform = refit_to_images(reconstruction, images, transform)
-            report["similarity_refitted_to_the_images"] = True
-        left_out = left_out_cameras(reconstruction, models)
-        if left_out:
-            images += pose_left_out(ctx, scan, cloud.sensor, images, left_out, options)
-        report["joint_adjustment"] = adjust_jointly(ctx, images, options,
-                                                    placed_by_icp=chosen == "icp" and verdict["status"] == "strong")
-        report["images"] = {**image_poses.summary(images), "left_out_by_the_sfm": sorted(left_out),
-                            "carry_a_weak_similarity": report["images"]["carry_a_weak_similarity"]}
+
+    images, left_out = None, {}
+    if section["image_poses"] and scan is not None and fitted:
+        images, left_out, transform = images_against_the_scan(ctx, reconstruction, models, scan, cloud.sensor,
+                                                              transform, verdict, chosen, options, photos, report)
+
     quality = quality_report(source_xyz, cloud.xyz, transform, section, spacing)
     holes = uncovered_areas(quality["aligned"], quality["distances"], section["coverage_distance_m"],
                             section["coverage_cell_m"])
@@ -146,20 +102,7 @@ def run(ctx: Context) -> None:
         write_image_poses(out, images, transform, {n: c.to_dict() for n, c in left_out.items()})
         cameras, starts = model_cameras_and_poses(reconstruction, Sim3.from_matrix(transform))
         write_image_overlays(out / "overlays", ctx.workspace.root, images, scan, {**cameras, **left_out}, starts)
-    if verdict["status"] != "strong":
-        message = weak_message(verdict, ctx.read("registration").parent / REJECTED)
-        carried = images is not None and report["images"]["carry_a_weak_similarity"]
-        if not carried and not section["accept_weak"]:
-            rejected = ctx.workspace.root / REJECTED
-            remove_path(rejected)
-            shutil.copytree(out, rejected)
-            raise UserError(message.replace(str(ctx.read("registration").parent / REJECTED), str(rejected)))
-        log.warning(message.split(". See")[0] + (
-            f"; but {report['images']['confirmed']} of {report['images']['images']} images are confirmed against the "
-            "scan on their own: the similarity is refitted to them, and only they (and the videos' frames) get "
-            "ground truth" if carried else "; used anyway (register_lidar.accept_weak)"))
-    else:
-        remove_path(ctx.workspace.root / REJECTED)
+    stop_or_warn_if_weak(ctx, out, verdict, report.get("images") if images is not None else None)
     for hole in holes[:10]:
         log.warning(f"seen by the cameras but not scanned: around x={hole['x']:.1f} y={hole['y']:.1f} "
                     f"({hole['far_share']:.0%} of {hole['points']} reconstruction points far from the cloud)")
@@ -172,6 +115,103 @@ def run(ctx: Context) -> None:
     log.info(f"registration ({report['method']}): scale {report['scale']:.5f}, verdict {verdict['status']}"
              + (f": {verdict['photos_confirmed']} of {verdict['photos_checked']} photos confirm it, median "
                 f"{verdict['median_error_px']:.2f} px" if verdict.get("median_error_px") is not None else ""))
+
+
+def read_scan(ctx: Context) -> tuple:
+    """(cloud, median spacing, the ICP's target, the photos' scan (xyz, appearance, spacing) or None
+    without colour or intensity). The ICP's target: a voxel subsample, full resolution near the
+    reconstruction at the end; the photos see cloud.xyz."""
+    cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
+    spacing = json.loads((ctx.read("lidar") / "summary.json").read_text())["median_spacing_m"]
+    target = registration_target(cloud.xyz, spacing, ctx.section["icp_voxel_factor"] * ctx.section["final_distance_m"])
+    appearance = scan_appearance(cloud)
+    return cloud, spacing, target, (cloud.xyz, appearance, spacing) if appearance is not None else None
+
+
+def candidate_similarities(ctx: Context, reconstruction, source_xyz, target, spacing: float, photos: dict, scan,
+                           sensor, options: dict, manual: np.ndarray | None, report: dict) -> dict:
+    """{refinement: lidar_from_model} to choose from: refined (or as given) from the manual matrix,
+    the identity when the model is georegistered, else the global search, and where that finds
+    nothing, the photos posed from where the scanner stood. Notes the method in `report`."""
+    section = ctx.section
+    if manual is not None:
+        report["method"] = "manual" + (" + refinement" if section["refine"] else " (as given)")
+        log.info(f"manual registration from {section['manual_matrix']}" + (", refined" if section["refine"] else ""))
+        if not section["refine"]:
+            return {"as given": manual}
+        return refine(source_xyz, target, manual, section, spacing, photos, scan, options, report, ctx.progress)
+    if report["georegistered"]:
+        init = np.eye(4)
+        report["method"] = "gps + refinement"
+    else:
+        log.info("no georegistration: searching the registration globally")
+        try:
+            init, report["global_search"] = global_registration(
+                source_xyz, camera_ups(reconstruction, source_xyz), target, section, spacing, photos, scan, options)
+            report["method"] = "global + refinement"
+        except SearchFailed as failure:
+            init = similarity_from_scanner_views(ctx, photos, scan, sensor, options)
+            if init is None:
+                tried = write_failed_search(ctx, failure.tried)
+                raise UserError(f"{failure}, nor do the photos posed from where the scanner stood; what was "
+                                f"tried is in {tried}: give register_lidar.manual_matrix (a 4x4 text file or a "
+                                "MeshLab .mlp)") from None
+            report["method"] = "photos against the scan + refinement"
+            report["global_search_failed"] = str(failure)
+    results = refine(source_xyz, target, init, section, spacing, photos, scan, options, report, ctx.progress)
+    if report["georegistered"]:
+        results = without_runaway_scale(results, section["max_scale_change"])
+    return results
+
+
+def without_runaway_scale(results: dict, max_change: float) -> dict:
+    """The refinements of a georegistered model whose scale stayed within `max_change` of 1."""
+    kept = {method: transform for method, transform in results.items()
+            if abs(np.log(Sim3.from_matrix(transform).scale)) <= np.log(1 + max_change)}
+    if not kept:
+        scale = Sim3.from_matrix(next(iter(results.values()))).scale
+        raise UserError(f"ICP diverged: the scale ran away to {scale:.4f} from the georegistered 1.0 "
+                        f"(more than {max_change:.0%}); give register_lidar.manual_matrix")
+    return kept
+
+
+def images_against_the_scan(ctx: Context, reconstruction, models: dict, scan: tuple, sensor, transform: np.ndarray,
+                            verdict: dict, chosen: str, options: dict, photos: dict, report: dict):
+    """(images, left-out cameras, lidar_from_model): every image posed against the scan on its own,
+    the similarity refitted to those confirmed where it is weak and they carry it, the photos the
+    SfM left out posed from views of the scan, then the confirmed images adjusted together."""
+    images = pose_images(ctx, reconstruction, scan, Sim3.from_matrix(transform), options, photos)
+    carried = image_poses.carry_a_weak_similarity(image_poses.summary(images), options)
+    if verdict["status"] != "strong" and carried:
+        transform = refit_to_images(reconstruction, images, transform)
+        report["similarity_refitted_to_the_images"] = True
+    left_out = left_out_cameras(reconstruction, models)
+    if left_out:
+        images += pose_left_out(ctx, scan, sensor, images, left_out, options)
+    report["joint_adjustment"] = adjust_jointly(ctx, images, options,
+                                                placed_by_icp=chosen == "icp" and verdict["status"] == "strong")
+    report["images"] = {**image_poses.summary(images), "left_out_by_the_sfm": sorted(left_out),
+                        "carry_a_weak_similarity": carried}
+    return images, left_out, transform
+
+
+def stop_or_warn_if_weak(ctx: Context, out: Path, verdict: dict, images: dict | None) -> None:
+    """A weak similarity stops the run (its reports copied to registration.rejected/) unless the
+    images confirmed on their own carry it or the user accepts it; a strong one clears old rejects."""
+    if verdict["status"] == "strong":
+        remove_path(ctx.workspace.root / REJECTED)
+        return
+    message = weak_message(verdict, ctx.read("registration").parent / REJECTED)
+    carried = images is not None and images["carry_a_weak_similarity"]
+    if not carried and not ctx.section["accept_weak"]:
+        rejected = ctx.workspace.root / REJECTED
+        remove_path(rejected)
+        shutil.copytree(out, rejected)
+        raise UserError(message.replace(str(ctx.read("registration").parent / REJECTED), str(rejected)))
+    log.warning(message.split(". See")[0] + (
+        f"; but {images['confirmed']} of {images['images']} images are confirmed against the "
+        "scan on their own: the similarity is refitted to them, and only they (and the videos' frames) get "
+        "ground truth" if carried else "; used anyway (register_lidar.accept_weak)"))
 
 
 REJECTED = "registration.rejected"
@@ -239,11 +279,6 @@ def refit_to_images(reconstruction: pycolmap.Reconstruction, images: list, trans
         return transform
     log.info(f"the similarity refitted to the {len(confirmed)} images confirmed against the scan")
     return sim.matrix()
-
-
-def images_carry(summary: dict, options: dict) -> bool:
-    """Whether the images confirmed on their own are enough to go on when the similarity is weak."""
-    return summary["confirmed"] >= max(options["min_photos"], options["min_share"] * summary["images"])
 
 
 def log_image_poses(summary: dict) -> None:
@@ -340,7 +375,7 @@ def run_without_model(ctx: Context, models: dict) -> None:
     ordered = [images[n] for n in sorted(images)]
     adjustment = adjust_jointly(ctx, ordered, options)
     summary = image_poses.summary(ordered)
-    carried = images_carry(summary, options)
+    carried = image_poses.carry_a_weak_similarity(summary, options)
     verdict = {"status": "strong" if carried else "weak",
                "photos_checked": len(ordered), "photos_confirmed": summary["confirmed"],
                "median_error_px": summary["held_out_error_px_median"],
