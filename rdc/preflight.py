@@ -40,9 +40,11 @@ COST = {
     "cloud_bytes_per_point": 60.0,      # prepare_lidar's float32 copies (+ colours, normals)
     "process_bytes": 0.5e9,             # rdc's own process with its libraries loaded, before any data
     "memory_bytes_per_cloud_point": 150.0,   # prepare_lidar: chunks, cleaning (10M points 1.98 GB, 20M 3.5 GB)
-    "sfm_s_per_image_mpx": 3.3,         # SIFT + exhaustive matching + mapping, per sampled image
+    "sfm_s_per_image_mpx": 3.3,         # SIFT + matching + mapping, per sampled image of a 60-image SfM
     "localize_s_per_frame_mpx": 1.14,   # extraction + matching + PnP of a video frame
-    "register_s_per_photo_mpx": 6.1,    # register_lidar: a verified photo's render + matching
+    "register_s_per_image_mpx": 2.03,   # register_lidar: an image's renders + matching (the 30 checked photos,
+                                        # then every image of the model posed on its own: the small scene's 57 s)
+    "register_s_per_image_point": 5.6e-8,  # ... and its two renders' pass over the scan (0.57 s each at 20M points)
     "render_s_per_frame_mpx": 0.30,     # occlusion + ground-truth depth of a frame
     "export_s_per_frame_mpx": 0.32,     # copies, the visualization video
     "flow_s_per_pair_mpx": 0.09,        # render_flow, per frame pair and megapixel (118 pairs in 3.4 s)
@@ -62,6 +64,9 @@ FOOTPRINT_SHARE = 0.5
 GRAPH_CUT_BUDGET_BYTES_PER_POINT = 6000.0  # rdc.geometry.tiled_mesh's tile budget: points per GB of memory_gb
 TILE_FILL = 0.7  # the largest tile against its budget (8 tiles of at most 0.93M points for 1.33M allowed)
 MEASURED_ON_CORES = 2
+# The SfM's cost per image grows with the images (more pairs, bundle adjustments of more images): 61 s
+# for the small scene's 60 images, 1,059 s for the large preset's 400 (0.31 Mpx each): t ~ n^1.5.
+SFM_REFERENCE_IMAGES, SFM_EXPONENT = 60, 1.5
 # export.formats beside kitti, per frame pixel (the small scene's 148 frames): their own depth files
 # and (colmap) the undistorted images; the other images are links.
 FORMAT_BYTES_PER_PX = {"colmap": 0.35, "nerfstudio": 0.25, "tum": 0.15, "eth3d": 4.3}
@@ -253,6 +258,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
            [(min(video_sample, sum(n for n, _, _ in videos_px)), max(_capped_mpx(px, a, sift_side) for _, px, a in videos_px))
             if videos_px else (0, 0.0)]
     verified = min(config.get("register_lidar", {}).get("verify_photos") or 30, sampled)
+    posed = sum(n for n, _ in sift) if config.get("register_lidar", {}).get("image_poses", True) else 0
     render_mpx = max((_capped_mpx(px, a, 1024) for _, px, a in photos_px + videos_px), default=0.0)
     export_factor = 2 if config.get("export", {}).get("undistort") else 1
     strides = set(config.get("render_flow", {}).get("strides", [1]) or [])
@@ -273,9 +279,11 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     speed = MEASURED_ON_CORES / min(cores, 8)  # the steps use every core, up to a point
     steps_s = {name: speed * s for name, s in {
         "prepare_lidar": cloud_points * COST["prepare_s_per_point"],
-        "sfm": sum(n * mpx for n, mpx in sift) * COST["sfm_s_per_image_mpx"],
+        "sfm": sum(n * mpx for n, mpx in sift) * COST["sfm_s_per_image_mpx"]
+               * (max(sum(n for n, _ in sift), 1) / SFM_REFERENCE_IMAGES) ** (SFM_EXPONENT - 1),
         "localize_videos": sum(n * _capped_mpx(px, a, sift_side) for n, px, a in videos_px) * COST["localize_s_per_frame_mpx"],
-        "register_lidar": verified * render_mpx * COST["register_s_per_photo_mpx"]
+        "register_lidar": (verified + posed) * render_mpx * COST["register_s_per_image_mpx"]
+                          + posed * cloud_points * COST["register_s_per_image_point"]
                           + cloud_points * COST["register_s_per_point"],
         "occlusion_mesh": mesh_points * COST["mesh_s_per_point"],
         "render_depth": frame_px / 1e6 * COST["render_s_per_frame_mpx"],
