@@ -171,6 +171,14 @@ def visible_in_view(xyz, rotation, translation, min_depth, radius2, kind, params
     return out_index[:count], out_flat[:count], out_depth[:count]
 
 
+@numba.njit(cache=True, inline="always")
+def _pixel_in_image(xyz, i, rotation, translation, min_depth, kind, params, width, height):
+    """(whether point i is in front (z > min_depth) and its pixel in the image, column, row, depth)."""
+    x, y, z = _to_camera(xyz, i, rotation, translation)
+    u, v = _img_from_cam(x, y, z, kind, params) if z > min_depth else (-1.0, -1.0)
+    return 0 <= u < width and 0 <= v < height, u, v, z
+
+
 @numba.njit(cache=True)
 def pixels_in_image(xyz, rotation, translation, min_depth, kind, params, width, height):
     """(index, column, row, depth as float32) of the points in front of the camera (z > min_depth)
@@ -178,23 +186,19 @@ def pixels_in_image(xyz, rotation, translation, min_depth, kind, params, width, 
     20M points needs no array of its size (a view of it then costs 0.1 s, not 2 s)."""
     count = 0
     for i in range(len(xyz)):
-        x, y, z = _to_camera(xyz, i, rotation, translation)
-        if z > min_depth:
-            u, v = _img_from_cam(x, y, z, kind, params)
-            if 0 <= u < width and 0 <= v < height:
-                count += 1
+        inside, _, _, _ = _pixel_in_image(xyz, i, rotation, translation, min_depth, kind, params, width, height)
+        if inside:
+            count += 1
     index = np.empty(count, np.int64)
     columns = np.empty(count, np.int64)
     rows = np.empty(count, np.int64)
     depth = np.empty(count, np.float32)
     k = 0
     for i in range(len(xyz)):
-        x, y, z = _to_camera(xyz, i, rotation, translation)
-        if z > min_depth:
-            u, v = _img_from_cam(x, y, z, kind, params)
-            if 0 <= u < width and 0 <= v < height:
-                index[k], columns[k], rows[k], depth[k] = i, int(u), int(v), z
-                k += 1
+        inside, u, v, z = _pixel_in_image(xyz, i, rotation, translation, min_depth, kind, params, width, height)
+        if inside:
+            index[k], columns[k], rows[k], depth[k] = i, int(u), int(v), z
+            k += 1
     return index, columns, rows, depth
 
 
