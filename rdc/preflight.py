@@ -258,7 +258,8 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
            [(min(video_sample, sum(n for n, _, _ in videos_px)), max(_capped_mpx(px, a, sift_side) for _, px, a in videos_px))
             if videos_px else (0, 0.0)]
     verified = min(config.get("register_lidar", {}).get("verify_photos") or 30, sampled)
-    posed = sum(n for n, _ in sift) if config.get("register_lidar", {}).get("image_poses", True) else 0
+    sfm_images = sum(n for n, _ in sift)
+    posed = sfm_images if config.get("register_lidar", {}).get("image_poses", True) else 0
     render_mpx = max((_capped_mpx(px, a, 1024) for _, px, a in photos_px + videos_px), default=0.0)
     export_factor = 2 if config.get("export", {}).get("undistort") else 1
     strides = set(config.get("render_flow", {}).get("strides", [1]) or [])
@@ -280,7 +281,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     steps_s = {name: speed * s for name, s in {
         "prepare_lidar": cloud_points * COST["prepare_s_per_point"],
         "sfm": sum(n * mpx for n, mpx in sift) * COST["sfm_s_per_image_mpx"]
-               * (max(sum(n for n, _ in sift), 1) / SFM_REFERENCE_IMAGES) ** (SFM_EXPONENT - 1),
+               * (max(sfm_images, 1) / SFM_REFERENCE_IMAGES) ** (SFM_EXPONENT - 1),
         "localize_videos": sum(n * _capped_mpx(px, a, sift_side) for n, px, a in videos_px) * COST["localize_s_per_frame_mpx"],
         "register_lidar": (verified + posed) * render_mpx * COST["register_s_per_image_mpx"]
                           + posed * cloud_points * COST["register_s_per_image_point"]
