@@ -45,13 +45,16 @@ COST = {
     "register_s_per_image_mpx": 2.03,   # register_lidar: an image's renders + matching (the 30 checked photos,
                                         # then every image of the model posed on its own: the small scene's 57 s)
     "register_s_per_image_point": 5.6e-8,  # ... and its two renders' pass over the scan (0.57 s each at 20M points)
+    "register_s_per_check_point": 1.7e-7,  # ... a checked photo's renders of the scan, one per similarity judged
+                                           # (the large preset: 30 photos checked in 2 min at 20M points)
     "render_s_per_frame_mpx": 0.30,     # occlusion + ground-truth depth of a frame
     "export_s_per_frame_mpx": 0.32,     # copies, the visualization video
     "flow_s_per_pair_mpx": 0.09,        # render_flow, per frame pair and megapixel (118 pairs in 3.4 s)
     "mesh_s_per_point": 1.1e-4,         # occlusion mesh (benchmarks/scale.py, large preset: 6.7M mesh points 760 s)
     # The scan-sized parts, per cloud point (benchmarks/scale.py, large preset, 2 idle cores):
     "prepare_s_per_point": 7.2e-6,      # prepare_lidar: read, clean, write (20M points 144 s)
-    "register_s_per_point": 6.2e-6,     # register_lidar's ICP target: voxels, normals, ICP (20M points 124 s)
+    "register_s_per_point": 1.39e-5,    # register_lidar's read of the scan and ICP: voxels, normals, ICP (the
+                                        # large preset's 20M points: read 54 s, ICP 223 s)
     "register_bytes_per_point": 175.0,  # its peak (20M points 4.0 GB)
     "register_photos_bytes": 0.45e9,    # its photos' renders and features (the small scene's step: 0.97 GB)
     "mesh_base_bytes_per_point": 280.0,  # occlusion mesh: points, rays, normals of the whole mesh input
@@ -285,6 +288,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
         "localize_videos": sum(n * _capped_mpx(px, a, sift_side) for n, px, a in videos_px) * COST["localize_s_per_frame_mpx"],
         "register_lidar": (verified + posed) * render_mpx * COST["register_s_per_image_mpx"]
                           + posed * cloud_points * COST["register_s_per_image_point"]
+                          + verified * cloud_points * COST["register_s_per_check_point"]
                           + cloud_points * COST["register_s_per_point"],
         "occlusion_mesh": mesh_points * COST["mesh_s_per_point"],
         "render_depth": frame_px / 1e6 * COST["render_s_per_frame_mpx"],
