@@ -154,3 +154,17 @@ def test_no_gps_scene_has_no_position_and_a_random_similarity_scan(synth_small_n
     mesh.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(scene / "truth" / "mesh.ply"))))
     distance = mesh.compute_distance(o3d.core.Tensor(in_scene[::50].astype(np.float32))).numpy()
     assert np.quantile(distance, 0.99) < 0.03 / min(scale, 1)  # the 5 mm noise, scaled back
+
+
+def test_texture_lookup_is_bilinear_wrapping_columns_and_clamping_rows():
+    """The renderer's texel lookup: a texel centre gives the texel, halfway between two gives their
+    mean, columns wrap around (a pole's texture), rows clamp at the edges."""
+    from rdc.synth.render import _bilinear
+
+    texture = np.arange(2 * 4 * 3, dtype=np.float32).reshape(2, 4, 3)
+    u = np.array([0.5, 1.0, 3.5, 4.0, 4.5, 0.5, 2.5])
+    v = np.array([0.5, 0.5, 1.5, 1.5, 0.5, -3.0, 9.0])
+    got = _bilinear(texture, u, v)
+    expected = [texture[0, 0], (texture[0, 0] + texture[0, 1]) / 2, texture[1, 3], (texture[1, 3] + texture[1, 0]) / 2,
+                texture[0, 0], texture[0, 0], texture[1, 2]]
+    assert np.array_equal(got, np.array(expected, np.float64))

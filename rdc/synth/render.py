@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import open3d as o3d
 
@@ -12,15 +13,25 @@ INVALID_ID = o3d.t.geometry.RaycastingScene.INVALID_ID
 
 
 def _bilinear(texture: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    h, w = texture.shape[:2]
-    u, v = u - 0.5, np.clip(v - 0.5, 0, h - 1)
-    u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-    fu, fv = (u - u0)[:, None], (v - v0)[:, None]
-    u0w, u1w = u0 % w, (u0 + 1) % w  # wrap around columns (poles), rows clamp
-    v1 = np.minimum(v0 + 1, h - 1)
-    top = texture[v0, u0w] * (1 - fu) + texture[v0, u1w] * fu
-    bottom = texture[v1, u0w] * (1 - fu) + texture[v1, u1w] * fu
-    return top * (1 - fv) + bottom * fv
+    """The texture at texel coordinates (u, v), bilinear: columns wrap around (poles), rows clamp."""
+    out = np.empty((len(u), texture.shape[2]), np.float64)
+    _bilinear_into(texture, np.ascontiguousarray(u, np.float64), np.ascontiguousarray(v, np.float64), out)
+    return out
+
+
+@numba.njit(cache=True)
+def _bilinear_into(texture, u, v, out):
+    # one pass per point, the arithmetic (float64) in the order numpy's array form did it: the same bytes
+    h, w = texture.shape[0], texture.shape[1]
+    for i in range(len(u)):
+        uu, vv = u[i] - 0.5, min(max(v[i] - 0.5, 0.0), h - 1.0)
+        u0, v0 = np.int64(np.floor(uu)), np.int64(np.floor(vv))
+        fu, fv = uu - u0, vv - v0
+        u0w, u1w, v1 = u0 % w, (u0 + 1) % w, min(v0 + 1, h - 1)
+        for c in range(out.shape[1]):
+            top = texture[v0, u0w, c] * (1 - fu) + texture[v0, u1w, c] * fu
+            bottom = texture[v1, u0w, c] * (1 - fu) + texture[v1, u1w, c] * fu
+            out[i, c] = top * (1 - fv) + bottom * fv
 
 
 class Renderer:
