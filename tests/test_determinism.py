@@ -85,6 +85,29 @@ def test_sift_on_every_core_writes_the_rows_of_one_thread(synth_small, tmp_path)
         assert db.execute("select min(rows) from keypoints").fetchone()[0] > 500
 
 
+def test_the_probes_features_seed_the_extraction_with_the_same_rows(synth_small, tmp_path):
+    """The weak-texture probes' SIFT (rdc.io.colmap.choose_peak_threshold) written into the SfM's
+    database before the extraction, which skips those images: the database row for row that of an
+    extraction of every image."""
+    from rdc.io.colmap import (CameraGroup, choose_peak_threshold, extract_in_order, extract_registered,
+                               extraction_options, register_in_order, write_features)
+
+    root = synth_small / "input" / "Pictures"
+    names = [p.relative_to(root).as_posix() for p in sorted(root.rglob("*.jpg"))][:6]
+    group = CameraGroup(names, {"model": "OPENCV"})
+    features: dict = {}
+    threshold, _ = choose_peak_threshold(root, names, group.camera, extraction_options(1600, 8192), 100, tmp_path,
+                                         features=features)
+    assert threshold == group.peak_threshold and len(features) == 3
+    seeded = tmp_path / "seeded.db"
+    register_in_order(seeded, root, [group], 8192)
+    write_features(seeded, features)
+    extract_registered(seeded, root, [group], 1600, 8192, num_threads=2)
+    whole = tmp_path / "whole.db"
+    extract_in_order(whole, root, [group], 1600, 8192, num_threads=2)
+    assert _content(seeded) == _content(whole)
+
+
 @pytest.mark.slow
 def test_two_runs_give_byte_identical_outputs(synth_small, tmp_path, capsys):
     scene = tmp_path / "scene"

@@ -33,10 +33,11 @@ def extraction_options(max_image_size: int, max_num_features: int, peak_threshol
 
 def choose_peak_threshold(image_root: Path, names: list[str], camera: dict,
                           options: pycolmap.FeatureExtractionOptions, min_keypoints: int,
-                          scratch: Path, probes: int = 3) -> tuple[float, int]:
+                          scratch: Path, probes: int = 3, features: dict | None = None) -> tuple[float, int]:
     """(SIFT peak threshold, median keypoints of the probe images at COLMAP's default): the default unless a few
     images of the group give fewer than `min_keypoints`, then a third of it, then a ninth (weakly
-    textured rooms: 60-800 keypoints at the default, 2,400-3,800 at a ninth)."""
+    textured rooms: 60-800 keypoints at the default, 2,400-3,800 at a ninth). `features`, when given,
+    receives {image name: (keypoints, descriptors)} of the probes at the threshold returned."""
     probe = [names[i] for i in np.linspace(0, len(names) - 1, min(probes, len(names))).astype(int)]
     threshold, medians = options.sift.peak_threshold, []
     for attempt in range(3):
@@ -46,7 +47,12 @@ def choose_peak_threshold(image_root: Path, names: list[str], camera: dict,
         trial = extraction_options(options.max_image_size, options.sift.max_num_features, threshold, num_threads=-1)
         extract_camera_group(database, image_root, probe, camera, trial)
         db = pycolmap.Database.open(str(database))
-        medians.append(int(np.median([db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()])))
+        images = db.read_all_images()
+        medians.append(int(np.median([db.num_keypoints_for_image(im.image_id) for im in images])))
+        if features is not None:
+            features.clear()
+            features.update({im.name: (db.read_keypoints(im.image_id), db.read_descriptors(im.image_id))
+                             for im in images})
         db.close()
         database.unlink()
         if medians[-1] >= min_keypoints or attempt == 2:
@@ -109,6 +115,19 @@ def register_in_order(database: Path, image_root: Path, groups: list[CameraGroup
     if by_id != expected:
         raise RuntimeError(f"{database}: the images were registered as {len(by_id)} in another order or number "
                            f"than the {len(expected)} given (first: {expected[:1]})")
+
+
+def write_features(database: Path, features: dict) -> None:
+    """{image name: (keypoints, descriptors)} written for those registered images (an extraction then
+    skips them: COLMAP leaves an image whose features exist as they are)."""
+    db = pycolmap.Database.open(str(database))
+    try:
+        for name, (keypoints, descriptors) in features.items():
+            image_id = db.read_image_with_name(name).image_id
+            db.write_keypoints(image_id, keypoints)
+            db.write_descriptors(image_id, descriptors)
+    finally:
+        db.close()
 
 
 def extract_in_order(database: Path, image_root: Path, groups: list[CameraGroup], max_image_size: int,

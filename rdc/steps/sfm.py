@@ -19,7 +19,7 @@ from rdc.errors import UserError
 from rdc.geometry.camera import CameraModel
 from rdc.io.cameras import intrinsics_fixed
 from rdc.io.colmap import (CPU, CameraGroup, choose_peak_threshold, extract_registered, extraction_options,
-                           match_pairs, register_in_order, verification_options, write_model)
+                           match_pairs, register_in_order, verification_options, write_features, write_model)
 from rdc.io.metadata import read_tables, sampled_videos_digest
 from rdc.progress import sqlite_rows
 from rdc.step import Context, Step
@@ -142,24 +142,28 @@ def final_bundle_adjustment(reconstruction: pycolmap.Reconstruction, fixed_camer
     pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve()
 
 
-def camera_groups(ctx: Context, frames: pd.DataFrame, scratch: Path) -> tuple[dict[str, CameraGroup], list[str]]:
-    """{sequence: CameraGroup} in the frames' order, and the sequences whose intrinsics are fixed; each
-    group's SIFT threshold from a few of its images (rdc.io.colmap.choose_peak_threshold)."""
+def camera_groups(ctx: Context, frames: pd.DataFrame, scratch: Path) -> tuple[dict[str, CameraGroup], list[str], dict]:
+    """{sequence: CameraGroup} in the frames' order, the sequences whose intrinsics are fixed, and the
+    features of the probe images where they are the extraction's own (no mask); each group's SIFT
+    threshold from a few of its images (rdc.io.colmap.choose_peak_threshold)."""
     section, ws = ctx.section, ctx.workspace.root
     options = extraction_options(section["max_image_size"], section["max_num_features"])
-    groups, fixed = {}, []
+    groups, fixed, probed = {}, [], {}
     for sequence, rows in frames.groupby("sequence", sort=False):
         camera = camera_for(rows, section["camera_model"], section["known_intrinsics"])
+        features: dict = {}
         threshold, keypoints = choose_peak_threshold(ws, rows.image.tolist(), camera, options,
-                                                     section["min_keypoints"], scratch)
+                                                     section["min_keypoints"], scratch, features=features)
         if threshold != options.sift.peak_threshold:
             log.info(f"{sequence}: weak texture ({keypoints} SIFT keypoints per image at the default "
                      f"threshold), extracting with peak threshold {threshold:.4g}")
-        groups[sequence] = CameraGroup(rows.image.tolist(), camera, threshold,
-                                       mask_for(ctx, sequence, bool((rows.fps > 0).any())))
+        mask = mask_for(ctx, sequence, bool((rows.fps > 0).any()))
+        groups[sequence] = CameraGroup(rows.image.tolist(), camera, threshold, mask)
+        if mask is None:  # the probes' SIFT had no mask: with one, the extraction's differs
+            probed.update(features)
         if camera["fixed"]:
             fixed.append(sequence)
-    return groups, fixed
+    return groups, fixed, probed
 
 
 def run(ctx: Context) -> None:
@@ -172,10 +176,11 @@ def run(ctx: Context) -> None:
         raise UserError(f"only {len(frames)} frames were sampled: the reconstruction needs at least 3")
     out = ctx.output("sfm", directory=True)
     database = out / "database.db"
-    groups, fixed_groups = camera_groups(ctx, frames, out)
+    groups, fixed_groups, probed = camera_groups(ctx, frames, out)
     thresholds = {sequence: group.peak_threshold for sequence, group in groups.items()}
     # SIFT on every core, the database's ids in the groups' order: the same rows as one thread gives
     register_in_order(database, ws, list(groups.values()), section["max_num_features"])
+    write_features(database, probed)  # the probes' SIFT is not done twice
     with ctx.watch("features", len(frames), lambda: sqlite_rows(database, "keypoints"), unit="image"):
         extract_registered(database, ws, list(groups.values()), section["max_image_size"],
                            section["max_num_features"], num_threads=-1)
