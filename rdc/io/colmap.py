@@ -49,13 +49,13 @@ def choose_peak_threshold(image_root: Path, names: list[str], camera: dict,
         db = pycolmap.Database.open(str(database))
         images = db.read_all_images()
         medians.append(int(np.median([db.num_keypoints_for_image(im.image_id) for im in images])))
-        if features is not None:
-            features.clear()
+        chosen = medians[-1] >= min_keypoints or attempt == 2
+        if chosen and features is not None:
             features.update({im.name: (db.read_keypoints(im.image_id), db.read_descriptors(im.image_id))
                              for im in images})
         db.close()
         database.unlink()
-        if medians[-1] >= min_keypoints or attempt == 2:
+        if chosen:
             break
         threshold /= 3
     return threshold, medians[0]
