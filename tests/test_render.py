@@ -120,13 +120,63 @@ def test_the_views_of_the_scan_project_in_one_pass_as_through_pycolmap(model, pa
     xyz = np.r_[rng.uniform(-20, 20, (300_000, 3)), [[0.0, -29.9995, 5.0]]]  # one point just inside the near limit
     rotation = look_at(np.array([0.0, -30.0, 5.0]), np.zeros(3))
     pose = np.c_[rotation, -rotation @ np.array([0.0, -30.0, 5.0])]
-    index, points = points_in_view(xyz, rotation, pose[:, 3], scan_view.MIN_DEPTH_M, np.inf)
+    camera = CameraModel(model, 640, 480, tuple(params))
+    radius2 = scan_view.normalized_view(camera)[2]  # the image's corners, undistorted
+    index, points = points_in_view(xyz, rotation, pose[:, 3], scan_view.MIN_DEPTH_M, radius2)
     pixels = np.asarray(pycolmap.Camera(model=model, width=640, height=480, params=params).img_from_cam(points))
     inside = (pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < 640) & (pixels[:, 1] < 480)
     expected = (pixels[inside, 0].astype(np.int64), pixels[inside, 1].astype(np.int64),
                 points[inside, 2].astype(np.float32), index[inside])
-    found = scan_view._in_image(xyz, CameraModel(model, 640, 480, tuple(params)), pose)
+    found = scan_view._in_image(xyz, camera, pose)
     assert inside.sum() > 50_000 and all(np.array_equal(a, b) for a, b in zip(found, expected))
+
+
+def test_a_point_far_outside_the_view_is_not_folded_into_it_by_the_lens_polynomial():
+    """With k1 < 0, OPENCV's distortion polynomial maps a ray 1.9 units off the axis (62 deg, far
+    beyond a 640 px image at f = 1000) back into the image: the scan's views do not render it."""
+    import pycolmap
+
+    from rdc.geometry import scan_view
+    from rdc.geometry.camera import CameraModel
+
+    params = [1000.0, 1000.0, 320.0, 240.0, -0.3, 0.0, 0.0, 0.0]
+    folded = np.asarray(pycolmap.Camera(model="OPENCV", width=640, height=480, params=params)
+                        .img_from_cam(np.array([[1.9, 0.0, 1.0]])))[0]
+    assert 0 <= folded[0] < 640 and 0 <= folded[1] < 480  # where the polynomial alone would put it
+    xyz = np.array([[1.9, 0.0, 1.0], [0.1, 0.05, 1.0]])
+    columns, rows, depth, index = scan_view._in_image(xyz, CameraModel("OPENCV", 640, 480, tuple(params)),
+                                                      np.c_[np.eye(3), np.zeros(3)])
+    assert index.tolist() == [1]
+
+
+@pytest.mark.parametrize("model, params", MODELS)
+def test_a_view_of_an_indexed_scan_renders_exactly_the_whole_scans_view(model, params, monkeypatch):
+    """A cloud of at least frustum.INDEX_MIN_POINTS is indexed in blocks and a view projects only the
+    blocks its frustum may see: the same points, pixels and depths as the whole pass (as sets: the
+    blocks come in their own order), and the same render, colour, depth and winning point per pixel."""
+    from rdc.geometry import frustum, scan_view
+    from rdc.geometry.camera import CameraModel
+    from rdc.geometry.poses import look_at
+
+    rng = np.random.default_rng(5)
+    ground = np.c_[rng.uniform(-60, 60, (250_000, 2)), rng.normal(0, 0.05, 250_000)]
+    boxes = rng.uniform(-20, 20, (50_000, 3)) * [1, 1, 0.2] + [0, 0, 4]
+    xyz, rgb = np.r_[ground, boxes], rng.uniform(0, 1, (300_000, 3))
+    centre = np.array([-25.0, -30.0, 12.0])
+    rotation = look_at(centre, np.array([0.0, 0.0, 0.0]))
+    pose = np.c_[rotation, -rotation @ centre]
+    camera = CameraModel(model, 640, 480, tuple(params))
+    whole_pass = scan_view._in_image(xyz, camera, pose)
+    whole_view = scan_view.render_scan(xyz, rgb, camera, pose, 0.2)
+    monkeypatch.setattr(frustum, "INDEX_MIN_POINTS", 1000)
+    blocks = frustum.point_index(xyz)
+    seen = blocks.visible(pose, *scan_view.normalized_view(camera)[:2], scan_view.MIN_DEPTH_M)
+    indexed_pass = scan_view._in_image(xyz, camera, pose)
+    indexed_view = scan_view.render_scan(xyz, rgb, camera, pose, 0.2)
+    assert 0 < len(seen) < 0.7 * len(blocks.starts) and len(whole_pass[3]) > 20_000
+    assert set(zip(*(a.tolist() for a in whole_pass))) == set(zip(*(a.tolist() for a in indexed_pass)))
+    assert all(np.array_equal(getattr(whole_view, name), getattr(indexed_view, name))
+               for name in ("image", "depth_m", "winner"))
 
 
 def test_the_depth_buffer_keeps_the_nearest_and_counts_every_point():

@@ -3,6 +3,8 @@ chunks of bounded size (a 100M-point cloud renders without a second copy of it p
 
 from __future__ import annotations
 
+import weakref
+
 import numba
 import numpy as np
 
@@ -55,6 +57,62 @@ class PointBlocks:
             size += end - self.starts[block]
         if start is not None:
             yield slice(start, end)
+
+
+class PointIndex:
+    """A cloud's points grouped into cubic blocks, for views that project only the blocks their
+    frustum may see: `xyz` the points in block order (a copy: read in place through an index, the
+    blocks cost more than the whole cloud read in order), `order` their index in the cloud. Block b
+    holds xyz[starts[b]:ends[b]] (in increasing index), within low[b]..high[b]."""
+
+    def __init__(self, xyz: np.ndarray, target_blocks: int = 16384):
+        low = xyz.min(axis=0)
+        extent = np.maximum(xyz.max(axis=0) - low, 1e-3)
+        block_m = float(max(np.prod(extent) / target_blocks, 1e-9) ** (1 / 3))
+        dims = np.floor(extent / block_m).astype(np.int64) + 1
+        keys = _block_keys(xyz, low.astype(np.float64), block_m, dims)
+        self.order = np.argsort(keys, kind="stable")
+        keys = keys[self.order]
+        boundaries = np.flatnonzero(np.diff(keys)) + 1
+        del keys
+        self.xyz = np.ascontiguousarray(xyz[self.order])
+        self.starts = np.concatenate([[0], boundaries]).astype(np.int64)
+        self.ends = np.concatenate([boundaries, [len(xyz)]]).astype(np.int64)
+        self.low = np.minimum.reduceat(self.xyz, self.starts, axis=0)
+        self.high = np.maximum.reduceat(self.xyz, self.starts, axis=0)
+
+    visible = PointBlocks.visible
+
+
+@numba.njit(cache=True)
+def _block_keys(xyz, low, block_m, dims):
+    keys = np.empty(len(xyz), np.int64)
+    for i in range(len(xyz)):
+        cx = min(int((xyz[i, 0] - low[0]) / block_m), dims[0] - 1)
+        cy = min(int((xyz[i, 1] - low[1]) / block_m), dims[1] - 1)
+        cz = min(int((xyz[i, 2] - low[2]) / block_m), dims[2] - 1)
+        keys[i] = (cx * dims[1] + cy) * dims[2] + cz
+    return keys
+
+
+# Clouds this large are indexed on their first view (a view of 20M points costs 0.6 s unindexed, 0.2 s
+# indexed on the large preset, and registering a large site renders it hundreds of times; the index
+# holds a copy of the points, 32 bytes a point); smaller ones are projected whole.
+INDEX_MIN_POINTS = 1_000_000
+_INDEXES: dict = {}
+
+
+def point_index(xyz: np.ndarray) -> PointIndex | None:
+    """The PointIndex of `xyz` (built once per array and kept while it lives; a forked worker
+    inherits its parent's), or None for a cloud too small to gain from one."""
+    if len(xyz) < INDEX_MIN_POINTS:
+        return None
+    key = id(xyz)
+    entry = _INDEXES.get(key)
+    if entry is None or entry[0]() is not xyz:
+        entry = (weakref.ref(xyz, lambda _, key=key: _INDEXES.pop(key, None)), PointIndex(xyz))
+        _INDEXES[key] = entry
+    return entry[1]
 
 
 @numba.njit(cache=True, inline="always")
@@ -172,21 +230,24 @@ def visible_in_view(xyz, rotation, translation, min_depth, radius2, kind, params
 
 
 @numba.njit(cache=True, inline="always")
-def _pixel_in_image(xyz, i, rotation, translation, min_depth, kind, params, width, height):
-    """(whether point i is in front (z > min_depth) and its pixel in the image, column, row, depth)."""
+def _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width, height):
+    """(whether point i is in front (z > min_depth), inside the normalized radius sqrt(radius2) and
+    its pixel in the image, column, row, depth). Without the radius, a lens's distortion polynomial
+    folds points far outside the field of view back into the image."""
     x, y, z = _to_camera(xyz, i, rotation, translation)
-    u, v = _img_from_cam(x, y, z, kind, params) if z > min_depth else (-1.0, -1.0)
+    in_view = z > min_depth and x * x + y * y <= radius2 * z * z
+    u, v = _img_from_cam(x, y, z, kind, params) if in_view else (-1.0, -1.0)
     return 0 <= u < width and 0 <= v < height, u, v, z
 
 
 @numba.njit(cache=True)
-def pixels_in_image(xyz, rotation, translation, min_depth, kind, params, width, height):
-    """(index, column, row, depth as float32) of the points in front of the camera (z > min_depth)
-    whose pixel (floored) lies in the image: one pass to count, one to fill, so that a scan of
+def pixels_in_image(xyz, rotation, translation, min_depth, radius2, kind, params, width, height):
+    """(index, column, row, depth as float32) of the points in front of the camera (z > min_depth),
+    inside the normalized radius sqrt(radius2), whose pixel (floored) lies in the image: one pass to count, one to fill, so that a scan of
     20M points needs no array of its size (a view of it then costs 0.1 s, not 2 s)."""
     count = 0
     for i in range(len(xyz)):
-        inside, _, _, _ = _pixel_in_image(xyz, i, rotation, translation, min_depth, kind, params, width, height)
+        inside, _, _, _ = _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width, height)
         if inside:
             count += 1
     index = np.empty(count, np.int64)
@@ -195,10 +256,38 @@ def pixels_in_image(xyz, rotation, translation, min_depth, kind, params, width, 
     depth = np.empty(count, np.float32)
     k = 0
     for i in range(len(xyz)):
-        inside, u, v, z = _pixel_in_image(xyz, i, rotation, translation, min_depth, kind, params, width, height)
+        inside, u, v, z = _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width, height)
         if inside:
             index[k], columns[k], rows[k], depth[k] = i, int(u), int(v), z
             k += 1
+    return index, columns, rows, depth
+
+
+@numba.njit(cache=True)
+def pixels_in_blocks(xyz, order, starts, ends, blocks, rotation, translation, min_depth, radius2, kind, params,
+                     width, height):
+    """pixels_in_image over `blocks` of a PointIndex (`xyz` and `order` its own), the index into the
+    cloud: the same points, pixels and depths as pixels_in_image of the cloud where the blocks cover
+    every point in view, in block order."""
+    count = 0
+    for b in blocks:
+        for k in range(starts[b], ends[b]):
+            inside, _, _, _ = _pixel_in_image(xyz, k, rotation, translation, min_depth, radius2, kind, params,
+                                              width, height)
+            if inside:
+                count += 1
+    index = np.empty(count, np.int64)
+    columns = np.empty(count, np.int64)
+    rows = np.empty(count, np.int64)
+    depth = np.empty(count, np.float32)
+    n = 0
+    for b in blocks:
+        for k in range(starts[b], ends[b]):
+            inside, u, v, z = _pixel_in_image(xyz, k, rotation, translation, min_depth, radius2, kind, params,
+                                              width, height)
+            if inside:
+                index[n], columns[n], rows[n], depth[n] = order[k], int(u), int(v), z
+                n += 1
     return index, columns, rows, depth
 
 

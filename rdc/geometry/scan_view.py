@@ -13,7 +13,7 @@ import numba
 import numpy as np
 
 from rdc.geometry.camera import CameraModel
-from rdc.geometry.frustum import PROJECTED_MODELS, pixels_in_image
+from rdc.geometry.frustum import PROJECTED_MODELS, pixels_in_blocks, pixels_in_image, point_index
 
 
 @dataclass
@@ -42,12 +42,14 @@ class ScanView:
 
 
 @numba.njit(cache=True)
-def _splat(columns, rows, depth, radius, width, height, zbuffer, winner):
+def _splat(columns, rows, depth, index, radius, width, height, zbuffer, winner):
+    """The nearest point wins each pixel; of two at the same depth, the lower index (whatever the
+    order the points come in)."""
     for i in range(len(depth)):
         c0, r0, z = columns[i], rows[i], depth[i]
         for r in range(max(r0 - radius, 0), min(r0 + radius + 1, height)):
             for c in range(max(c0 - radius, 0), min(c0 + radius + 1, width)):
-                if z < zbuffer[r, c]:
+                if z < zbuffer[r, c] or (z == zbuffer[r, c] and winner[r, c] >= 0 and index[i] < index[winner[r, c]]):
                     zbuffer[r, c] = z
                     winner[r, c] = i
 
@@ -90,15 +92,48 @@ def splat_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: 
 MIN_DEPTH_M = 1e-3
 
 
-def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray):
-    """(columns, rows, depth float32, index into xyz) of the points in front of the camera whose
-    pixel lies in the image: in one numba pass for the models it projects as pycolmap does."""
+def normalized_view(camera: CameraModel, margin: float = 1e-3):
+    """(x bounds, y bounds, squared radius) of the normalized coordinates that the image's border
+    undistorts to, widened by `margin`: the frustum of the camera (a PointIndex's blocks are tested
+    against its bounds, its points against its radius). None where the border does not undistort
+    (a lens beyond what its model inverts: its border's rays do not project back onto it)."""
+    width, height = camera.width, camera.height
+    along_x, along_y = np.linspace(0, width, 4 * width + 1), np.linspace(0, height, 4 * height + 1)
+    border = np.concatenate([np.stack([along_x, np.zeros_like(along_x)], 1),
+                             np.stack([along_x, np.full_like(along_x, height)], 1),
+                             np.stack([np.zeros_like(along_y), along_y], 1),
+                             np.stack([np.full_like(along_y, width), along_y], 1)])
+    colmap_camera = camera.to_pycolmap()
+    rays = np.asarray(colmap_camera.cam_from_img(border))
+    if not np.isfinite(rays).all():
+        return None
+    back = np.asarray(colmap_camera.img_from_cam(np.c_[rays, np.ones(len(rays))]))
+    if np.abs(back - border).max() > 0.5:
+        return None
+    x_bounds = (rays[:, 0].min() - margin, rays[:, 0].max() + margin)
+    y_bounds = (rays[:, 1].min() - margin, rays[:, 1].max() + margin)
+    return x_bounds, y_bounds, float(max(x * x for x in x_bounds) + max(y * y for y in y_bounds))
+
+
+def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, indexed: bool = True):
+    """(columns, rows, depth float32, index into xyz) of the points in front of the camera, inside
+    the cone of its image's corners, whose pixel lies in the image: in one numba pass for the models
+    it projects as pycolmap does (over the blocks of the view's frustum where the cloud is indexed)."""
     rotation = np.ascontiguousarray(cam_from_world[:, :3], np.float64)
     translation = np.ascontiguousarray(cam_from_world[:, 3], np.float64)
     if camera.model in PROJECTED_MODELS:
-        index, columns, rows, depth = pixels_in_image(xyz, rotation, translation, MIN_DEPTH_M,
-                                                      PROJECTED_MODELS[camera.model],
-                                                      np.asarray(camera.params, np.float64), camera.width, camera.height)
+        kind, params = PROJECTED_MODELS[camera.model], np.asarray(camera.params, np.float64)
+        view = normalized_view(camera)
+        blocks = point_index(xyz) if view is not None and indexed else None
+        radius2 = view[2] if view is not None else np.inf
+        if blocks is None:
+            index, columns, rows, depth = pixels_in_image(xyz, rotation, translation, MIN_DEPTH_M, radius2, kind,
+                                                          params, camera.width, camera.height)
+        else:
+            seen = blocks.visible(cam_from_world, view[0], view[1], MIN_DEPTH_M)
+            index, columns, rows, depth = pixels_in_blocks(blocks.xyz, blocks.order, blocks.starts, blocks.ends, seen,
+                                                           rotation, translation, MIN_DEPTH_M, radius2, kind,
+                                                           params, camera.width, camera.height)
         return columns, rows, depth, index
     points_cam = xyz @ rotation.T + translation
     front = np.flatnonzero(points_cam[:, 2] > MIN_DEPTH_M)
@@ -111,16 +146,16 @@ def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray):
 
 
 def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
-             leak_ratio: float, leak_window_factor: int = 2, smooth_only: bool = False):
+             leak_ratio: float, leak_window_factor: int = 2, smooth_only: bool = False, indexed: bool = True):
     """(depth (H, W), index into xyz of the point seen at each pixel or -1, splat radius)."""
-    columns, rows, depth, index = _in_image(xyz, camera, cam_from_world)
+    columns, rows, depth, index = _in_image(xyz, camera, cam_from_world, indexed)
     zbuffer = np.full((camera.height, camera.width), np.inf, np.float32)
     winner = np.full((camera.height, camera.width), -1, np.int64)
     radius = 0
     if len(depth):
         focal = float(camera.calibration_matrix()[0, 0])
         radius = splat_radius(spacing_m, focal, float(np.median(depth)))
-        _splat(columns, rows, depth, radius, camera.width, camera.height, zbuffer, winner)
+        _splat(columns, rows, depth, index, radius, camera.width, camera.height, zbuffer, winner)
         window = leak_window_factor * (radius + 1) + 3
         nearest = cv2.erode(zbuffer, np.ones((window, window), np.uint8))
         with np.errstate(invalid="ignore"):
@@ -141,7 +176,9 @@ def visible_points(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndar
     surface anywhere in a wide window (a point seen through a gap would carve a hole in the
     occlusion surface, so this errs on the side of seeing less); with `smooth_only`, pixels near a
     depth jump see nothing either (a ray grazing a silhouette erodes it)."""
-    _, winner, _ = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio, leak_window_factor, smooth_only)
+    # not indexed: occlusion_mesh's tiles are sized by its memory budget, which a copy of them would break
+    _, winner, _ = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio, leak_window_factor, smooth_only,
+                            indexed=False)
     return np.unique(winner[winner >= 0])
 
 
