@@ -150,3 +150,36 @@ def test_without_a_model_a_photo_of_another_place_gets_no_pose(small_scan_photo,
           f"off; another place: {posed.status} ({posed.reason}; tried {tried['tried']})")
     registration = _write_registration(tmp_path / "registration", {"pictures/dslr/foreign.jpg": posed.as_dict()})
     assert ScanPoses(registration).photo("pictures/dslr/foreign.jpg", true_pose) is None  # no ground truth
+
+
+def test_a_feature_is_lifted_onto_the_plane_of_the_scan_points_around_it():
+    """A tilted plane's points, and a ledge 1.5 m above its middle, rendered from 6 m: each pixel's
+    lifted point lies on the plane or on the ledge (within their 1 mm of noise) and on the pixel's ray."""
+    from rdc.geometry.poses import look_at
+    from rdc.geometry.scan_view import render_scan
+
+    rng = np.random.default_rng(4)
+    u, v = rng.uniform(-3, 3, (2, 120_000))
+    plane = np.c_[u, v, 0.3 * u - 0.2 * v + rng.normal(0, 0.001, u.size)]  # z = 0.3 x - 0.2 y
+    ledge = np.c_[rng.uniform(-0.8, 0.8, (20_000, 2)), 1.5 + rng.normal(0, 0.001, 20_000)]  # z = 1.5
+    xyz = np.r_[plane, ledge]
+    centre = np.array([0.5, -1.0, 6.0])
+    rotation = look_at(centre, np.zeros(3))
+    pose = np.c_[rotation, -rotation @ centre]
+    camera = CameraModel("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+    view = render_scan(xyz, np.full((len(xyz), 3), 0.5), camera, pose, 0.017)
+    pixels = np.c_[rng.uniform(100, 540, 400), rng.uniform(80, 400, 400)]
+    lifted, ok = image_poses.lift_to_surface(view, xyz, pixels, 3)
+    assert ok.mean() > 0.8
+    off_plane = np.abs(lifted[:, 2] - (0.3 * lifted[:, 0] - 0.2 * lifted[:, 1]))
+    off_ledge = np.abs(lifted[:, 2] - 1.5)
+    on_a_surface = np.minimum(off_plane, off_ledge) < 2e-3
+    # where the render's depth is smooth around the pixel, always; at the ledge's silhouette a window
+    # of both surfaces can fit one plane through them, nearly along the ray (PnP's RANSAC drops those)
+    ij = np.floor(pixels[ok]).astype(int)
+    smooth = np.array([np.ptp(view.depth_m[r - 4:r + 5, c - 4:c + 5]) < 0.2 for c, r in ij])
+    assert on_a_surface[smooth].all() and smooth.mean() > 0.8 and on_a_surface.mean() > 0.97
+    assert (off_ledge < 2e-3).sum() > 10
+    rays = np.asarray(camera.to_pycolmap().cam_from_img(pixels[ok]))
+    cam = lifted @ rotation.T + pose[:, 3]
+    np.testing.assert_allclose(cam[:, :2] / cam[:, 2:], rays, atol=1e-9)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 
+import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -58,31 +59,51 @@ class ImagePose:
 def lift_to_surface(view: ScanView, xyz: np.ndarray, pixels: np.ndarray, half_px: int) -> tuple[np.ndarray, np.ndarray]:
     """(scan-frame points (M, 3), mask (N,)): where each pixel's ray meets the plane through the scan
     points seen within `half_px` of it. Pixels near a depth edge or with too few points are dropped."""
-    rotation, translation = view.cam_from_world[:, :3], view.cam_from_world[:, 3]
+    rotation = np.ascontiguousarray(view.cam_from_world[:, :3], np.float64)
+    translation = np.ascontiguousarray(view.cam_from_world[:, 3], np.float64)
     rays = np.asarray(view.camera.to_pycolmap().cam_from_img(np.asarray(pixels, float)))
-    rays = np.concatenate([rays, np.ones((len(rays), 1))], axis=1)
-    height, width = view.winner.shape
-    ij = np.floor(pixels).astype(int)
-    points, ok = np.zeros((len(pixels), 3)), np.zeros(len(pixels), bool)
-    for k, (u, v) in enumerate(ij):
+    rays = np.ascontiguousarray(np.concatenate([rays, np.ones((len(rays), 1))], axis=1))
+    ij = np.floor(pixels).astype(np.int64).reshape(-1, 2)
+    points, ok = _lift(view.winner, np.asarray(xyz, np.float64), rotation, translation, rays, ij, int(half_px))
+    return (points[ok] - translation) @ rotation, ok
+
+
+@numba.njit(cache=True)
+def _lift(winner, xyz, rotation, translation, rays, ij, half_px):
+    """lift_to_surface's loop: camera-frame points and their mask."""
+    height, width = winner.shape
+    points, ok = np.zeros((len(ij), 3)), np.zeros(len(ij), np.bool_)
+    seen = np.empty((2 * half_px + 1) ** 2, np.int64)
+    for k in range(len(ij)):
+        u, v = ij[k, 0], ij[k, 1]
         if not (0 <= u < width and 0 <= v < height):
             continue
-        window = view.winner[max(v - half_px, 0):v + half_px + 1, max(u - half_px, 0):u + half_px + 1]
-        index = np.unique(window[window >= 0])
+        count = 0
+        for row in range(max(v - half_px, 0), min(v + half_px + 1, height)):
+            for col in range(max(u - half_px, 0), min(u + half_px + 1, width)):
+                if winner[row, col] >= 0:
+                    seen[count] = winner[row, col]
+                    count += 1
+        index = np.unique(seen[:count])
         if len(index) < 4:
             continue
-        near = xyz[index] @ rotation.T + translation
-        centre = near.mean(axis=0)
+        near = np.empty((len(index), 3))
+        for j in range(len(index)):
+            for axis in range(3):
+                near[j, axis] = (rotation[axis, 0] * xyz[index[j], 0] + rotation[axis, 1] * xyz[index[j], 1]
+                                 + rotation[axis, 2] * xyz[index[j], 2] + translation[axis])
+        centre = np.array([near[:, 0].mean(), near[:, 1].mean(), near[:, 2].mean()])
         _, singular, vt = np.linalg.svd(near - centre, full_matrices=False)
         normal = vt[2]
-        along = float(normal @ rays[k])
+        along = normal[0] * rays[k, 0] + normal[1] * rays[k, 1] + normal[2] * rays[k, 2]
         if singular[1] < 1e-9 or singular[2] > 0.3 * singular[1] or abs(along) < 1e-6:
             continue  # a depth edge, a corner or a line of points: no one plane
-        scale = float(normal @ centre) / along
+        scale = (normal[0] * centre[0] + normal[1] * centre[1] + normal[2] * centre[2]) / along
         if scale <= 0 or not (near[:, 2].min() * 0.97 <= scale <= near[:, 2].max() * 1.03):
             continue
-        points[k], ok[k] = scale * rays[k], True
-    return (points[ok] - translation) @ rotation, ok
+        points[k] = scale * rays[k]
+        ok[k] = True
+    return points, ok
 
 
 def correspondences(photo: its.Photo, scan: tuple, rendered: tuple, window_px: float):
