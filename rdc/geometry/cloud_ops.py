@@ -60,10 +60,20 @@ def voxel_subsample_index(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
 def voxel_centroids(xyz: np.ndarray, voxel_m: float) -> np.ndarray:
     """The centroid of each occupied voxel's points (open3d's voxel_down_sample, its grid from the
     points' lower bound less half a voxel; 13x faster at 20M points), in the order of the voxels."""
-    _, inverse, counts = np.unique(voxel_keys(xyz, voxel_m, xyz.min(axis=0) - 0.5 * voxel_m), return_inverse=True,
-                                   return_counts=True)
-    sums = np.stack([np.bincount(inverse, xyz[:, axis], minlength=len(counts)) for axis in range(3)], axis=1)
-    return sums / counts[:, None]
+    return weighted_voxel_centroids(xyz, None, voxel_m, xyz.min(axis=0) - 0.5 * voxel_m)[0]
+
+
+def weighted_voxel_centroids(xyz: np.ndarray, weights: np.ndarray | None, voxel_m: float,
+                             origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centroids, total weights) of the occupied voxels of the grid from `origin`: of points that
+    each stand for `weights` points (None: one each), so that the centroids of a grid's voxels give
+    those of a grid of twice the voxel, on the same origin, exactly."""
+    _, inverse, counts = np.unique(voxel_keys(xyz, voxel_m, origin), return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    totals = counts.astype(np.float64) if weights is None else np.bincount(inverse, weights, minlength=len(counts))
+    sums = np.stack([np.bincount(inverse, xyz[:, axis] if weights is None else xyz[:, axis] * weights,
+                                 minlength=len(counts)) for axis in range(3)], axis=1)
+    return sums / totals[:, None], totals
 
 
 def normal_radius(spacing: float) -> float:
@@ -73,18 +83,39 @@ def normal_radius(spacing: float) -> float:
 
 class ScanTarget:
     """The ICP's target: the scan voxel-subsampled (`cloud`, an open3d cloud with its normals, whose
-    attributes this stands in for: what only needs the scan's shape reads the subsample) and the
-    full-resolution points (`full_xyz`), which the last point-to-plane stages read near the
-    reconstruction only (`near`), their normals estimated there from their full-resolution
-    neighbourhoods: what the whole cloud's normals would give them."""
+    attributes this stands in for: what only needs the scan's shape reads the subsample), coarser
+    subsamples of it for the coarse stages (`level`), and the full-resolution points (`full_xyz`),
+    which the last point-to-plane stages read near the reconstruction only (`near`), their normals
+    estimated there from their full-resolution neighbourhoods: what the whole cloud's normals would
+    give them."""
 
-    def __init__(self, cloud: o3d.geometry.PointCloud, full_xyz: np.ndarray, radius: float, voxel_m: float,
-                 max_nn: int = 30):
-        self.cloud, self.full_xyz, self.radius, self.voxel_m, self.max_nn = cloud, full_xyz, radius, voxel_m, max_nn
+    def __init__(self, full_xyz: np.ndarray, spacing: float, voxel_m: float, max_nn: int = 30):
+        self.full_xyz, self.spacing, self.voxel_m, self.max_nn = full_xyz, spacing, voxel_m, max_nn
+        self.radius = normal_radius(spacing)
+        self.origin = full_xyz.min(axis=0) - 0.5 * voxel_m
+        self._levels = {0: TargetLevel(*weighted_voxel_centroids(full_xyz, None, voxel_m, self.origin),
+                                       normal_radius(max(spacing, voxel_m)))}
         self._tree = None
 
+    @property
+    def cloud(self) -> o3d.geometry.PointCloud:
+        return self._levels[0].cloud
+
     def __getattr__(self, name):
+        if name.startswith("_"):
+            raise AttributeError(name)
         return getattr(self.cloud, name)
+
+    def level(self, distance_m: float) -> "TargetLevel":
+        """The subsample a stage of that correspondence distance runs on: voxels of voxel_m x 2^k, the
+        largest at most a quarter of the distance (as open3d's multi-scale ICP samples its stages)."""
+        k = max(int(np.floor(np.log2(max(distance_m / (LEVEL_DISTANCE_VOXELS * self.voxel_m), 1.0)))), 0)
+        if k not in self._levels:
+            finer = self.level(distance_m / 2) if k > 1 else self._levels[0]
+            voxel = self.voxel_m * 2 ** k
+            self._levels[k] = TargetLevel(*weighted_voxel_centroids(finer.xyz, finer.weights, voxel, self.origin),
+                                          normal_radius(max(self.spacing, voxel)))
+        return self._levels[k]
 
     def near(self, xyz: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
         """(points, normals) of the full-resolution points within `reach` of any of `xyz`."""
@@ -122,10 +153,41 @@ def registration_target(xyz: np.ndarray, spacing: float, voxel_m: float):
         cloud = to_open3d(xyz)
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius(spacing), max_nn=30))
         return cloud
-    sample = to_open3d(voxel_centroids(xyz, voxel_m))
-    sample.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius(max(spacing, voxel_m)),
-                                                                  max_nn=30))
-    return ScanTarget(sample, np.asarray(xyz, np.float64), normal_radius(spacing), voxel_m)
+    return ScanTarget(np.asarray(xyz, np.float64), spacing, voxel_m)
+
+
+LEVEL_DISTANCE_VOXELS = 4  # a stage's subsample: voxels of at most a quarter of its correspondence distance
+
+
+class TargetLevel:
+    """One subsample of a ScanTarget: its points (each the centroid of `weights` scan points), their
+    normals and search tree made when first asked for."""
+
+    def __init__(self, xyz: np.ndarray, weights: np.ndarray, normal_radius_m: float):
+        self.xyz, self.weights, self.normal_radius_m = xyz, weights, normal_radius_m
+        self._cloud, self._tree = None, None
+
+    @property
+    def points_only(self) -> o3d.geometry.PointCloud:
+        """An open3d cloud of the points, without normals (what a point-to-point ICP reads)."""
+        return self._cloud if self._cloud is not None else to_open3d(self.xyz)
+
+    @property
+    def cloud(self) -> o3d.geometry.PointCloud:
+        if self._cloud is None:
+            self._cloud = to_open3d(self.xyz)
+            self._cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=self.normal_radius_m, max_nn=30))
+        return self._cloud
+
+    @property
+    def normals(self) -> np.ndarray:
+        return np.asarray(self.cloud.normals)
+
+    @property
+    def tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self.xyz)
+        return self._tree
 
 
 def median_spacing(xyz: np.ndarray, sample: int = 100_000, seed: int = 0) -> float:

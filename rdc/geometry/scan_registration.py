@@ -53,11 +53,12 @@ def fine_registration(source_xyz: np.ndarray, target, init: np.ndarray, section:
     """Multi-scale ICP with scale, then point-to-plane with a robust kernel at the finest scale.
 
     `target`: the scan with its normals (an open3d cloud), or a cloud_ops.ScanTarget (its voxel
-    subsample, see registration_target): then every stage runs on the subsample (the point-to-point
-    ones down to twice its voxel) but the point-to-plane ones within twice final_distance_m, which
-    run on the full-resolution points within their reach of the reconstruction: the last stages
+    subsample, see registration_target): then every stage runs on a subsample (the point-to-point
+    ones down to twice its voxel; each stage on the coarsest of its levels whose voxel is at most a
+    quarter of its distance) but the point-to-plane ones within twice final_distance_m, which run
+    on the full-resolution points within their reach of the reconstruction: the last stages
     converge where the whole cloud's do. `progress` (rdc.progress's signature): a bar over the stages."""
-    cloud = getattr(target, "cloud", target)
+    levels = getattr(target, "level", None)  # a ScanTarget's coarser subsamples for the coarse stages
     source = to_open3d(source_xyz)
     transform = np.asarray(init, float)
     finest = max(section["final_distance_m"], 3 * spacing)
@@ -69,6 +70,7 @@ def fine_registration(source_xyz: np.ndarray, target, init: np.ndarray, section:
                                                        "stage")
     history = []
     for distance in point_stages:
+        cloud = levels(distance).points_only if levels else target
         result = _icp(source, cloud, distance, transform, True, section["max_iterations"])
         history.append({"distance_m": distance, "fitness": result.fitness, "rmse_m": result.inlier_rmse,
                         "scale": Sim3.from_matrix(result.transformation).scale})
@@ -79,14 +81,15 @@ def fine_registration(source_xyz: np.ndarray, target, init: np.ndarray, section:
                             f"{result.fitness:.3f}): no overlap between the cloud and the reconstruction? "
                             "Check registration/report.png, or give register_lidar.manual_matrix")
         transform = np.asarray(result.transformation)
-    target_xyz, normals = np.asarray(cloud.points), np.asarray(cloud.normals)
-    tree = cKDTree(target_xyz)
-    full_within = 2 * section["final_distance_m"] if cloud is not target else -np.inf
+    whole = None if levels else (np.asarray(target.points), np.asarray(target.normals), cKDTree(target.points))
+    full_within = 2 * section["final_distance_m"] if levels else -np.inf
     for distance in plane_stages:
         if distance <= full_within:
             transform, fitness, rmse = _point_to_plane_full(source_xyz, target, transform, distance,
                                                             section["max_iterations"])
         else:
+            level = levels(distance) if levels else None
+            target_xyz, normals, tree = (level.xyz, level.normals, level.tree) if level else whole
             transform, fitness, rmse = point_to_plane_icp_with_scale(source_xyz, target_xyz, normals, transform,
                                                                      distance, section["max_iterations"], tree)
         history.append({"distance_m": distance, "fitness": fitness, "rmse_m": rmse,
