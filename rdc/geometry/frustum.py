@@ -243,11 +243,13 @@ def _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, par
 @numba.njit(cache=True)
 def pixels_in_image(xyz, rotation, translation, min_depth, radius2, kind, params, width, height):
     """(index, column, row, depth as float32) of the points in front of the camera (z > min_depth),
-    inside the normalized radius sqrt(radius2), whose pixel (floored) lies in the image: one pass to count, one to fill, so that a scan of
-    20M points needs no array of its size (a view of it then costs 0.1 s, not 2 s)."""
+    inside the normalized radius sqrt(radius2), whose pixel (floored) lies in the image: one pass
+    to count, one to fill, so that a scan of 20M points needs no array of its size (a view of it
+    then costs 0.1 s, not 2 s)."""
     count = 0
     for i in range(len(xyz)):
-        inside, _, _, _ = _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width, height)
+        inside, _, _, _ = _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width,
+                                          height)
         if inside:
             count += 1
     index = np.empty(count, np.int64)
@@ -256,7 +258,8 @@ def pixels_in_image(xyz, rotation, translation, min_depth, radius2, kind, params
     depth = np.empty(count, np.float32)
     k = 0
     for i in range(len(xyz)):
-        inside, u, v, z = _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width, height)
+        inside, u, v, z = _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width,
+                                          height)
         if inside:
             index[k], columns[k], rows[k], depth[k] = i, int(u), int(v), z
             k += 1

@@ -121,11 +121,11 @@ def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, 
     it projects as pycolmap does (over the blocks of the view's frustum where the cloud is indexed)."""
     rotation = np.ascontiguousarray(cam_from_world[:, :3], np.float64)
     translation = np.ascontiguousarray(cam_from_world[:, 3], np.float64)
+    view = normalized_view(camera)
+    radius2 = view[2] if view is not None else np.inf
     if camera.model in PROJECTED_MODELS:
         kind, params = PROJECTED_MODELS[camera.model], np.asarray(camera.params, np.float64)
-        view = normalized_view(camera)
         blocks = point_index(xyz) if view is not None and indexed else None
-        radius2 = view[2] if view is not None else np.inf
         if blocks is None:
             index, columns, rows, depth = pixels_in_image(xyz, rotation, translation, MIN_DEPTH_M, radius2, kind,
                                                           params, camera.width, camera.height)
@@ -136,7 +136,9 @@ def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, 
                                                            params, camera.width, camera.height)
         return columns, rows, depth, index
     points_cam = xyz @ rotation.T + translation
-    front = np.flatnonzero(points_cam[:, 2] > MIN_DEPTH_M)
+    depth = points_cam[:, 2]
+    in_cone = points_cam[:, 0] ** 2 + points_cam[:, 1] ** 2 <= radius2 * depth ** 2
+    front = np.flatnonzero((depth > MIN_DEPTH_M) & in_cone)
     pixels = camera.project(points_cam[front]) if len(front) else np.zeros((0, 2))
     inside = ((pixels[:, 0] >= 0) & (pixels[:, 1] >= 0) & (pixels[:, 0] < camera.width)
               & (pixels[:, 1] < camera.height))
