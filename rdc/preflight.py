@@ -44,9 +44,10 @@ COST = {
     "localize_s_per_frame_mpx": 1.14,   # extraction + matching + PnP of a video frame
     "register_s_per_image_mpx": 2.03,   # register_lidar: an image's renders + matching (the 30 checked photos,
                                         # then every image of the model posed on its own: the small scene's 57 s)
-    "register_s_per_image_point": 5.6e-8,  # ... and its two renders' pass over the scan (0.57 s each at 20M points)
-    "register_s_per_check_point": 1.7e-7,  # ... a checked photo's renders of the scan, one per similarity judged
-                                           # (the large preset: 30 photos checked in 2 min at 20M points)
+    "register_s_per_image_point": 1.7e-8,  # ... and its renders' pass over the scan's blocks in view (the large
+                                           # preset's 400 images posed in 6.5 min at 20M points)
+    "register_s_per_check_point": 9.8e-8,  # ... a checked photo's renders of the scan, one per similarity judged
+                                           # (the large preset: 30 photos checked in 78 s at 20M points)
     "render_s_per_frame_mpx": 0.30,     # occlusion + ground-truth depth of a frame
     "export_s_per_frame_mpx": 0.32,     # copies, the visualization video
     "flow_s_per_pair_mpx": 0.09,        # render_flow, per frame pair and megapixel (118 pairs in 3.4 s)
@@ -55,7 +56,8 @@ COST = {
     "prepare_s_per_point": 7.2e-6,      # prepare_lidar: read, clean, write (20M points 144 s)
     "register_s_per_point": 1.39e-5,    # register_lidar's read of the scan and ICP: voxels, normals, ICP (the
                                         # large preset's 20M points: read 54 s, ICP 223 s)
-    "register_bytes_per_point": 175.0,  # its peak (20M points 4.0 GB)
+    "register_bytes_per_point": 207.0,  # its peak (20M points 4.0 GB), and the index of the scan's blocks its
+                                        # views read (a copy of the points and their order: 32 bytes a point)
     "register_photos_bytes": 0.45e9,    # its photos' renders and features (the small scene's step: 0.97 GB)
     "mesh_base_bytes_per_point": 280.0,  # occlusion mesh: points, rays, normals of the whole mesh input
     "mesh_cut_bytes_per_point": 3000.0,  # Delaunay + graph cut of a tile, per tile point (1.23M points in one
