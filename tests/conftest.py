@@ -7,6 +7,31 @@ import rdc.log
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
+# The session's small scene and the pipeline run on it (about 4 min): under pytest-xdist
+# (README: `-n 2 --dist loadgroup`) every test that reads them runs on one worker, so that they are
+# made once; a test with a module fixture runs beside the other tests of its module, for the same reason.
+SMALL_SCENE_FIXTURES = {"synth_small", "synth_small_ingested", "synth_small_localized", "synth_small_registered",
+                        "synth_small_rendered"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        group = xdist_group(item)
+        if group:
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
+def xdist_group(item) -> str | None:
+    names = set(getattr(item, "fixturenames", ()))
+    if names & SMALL_SCENE_FIXTURES:
+        return "synth_small"
+    if "synth_small_no_gps" in names:
+        return "synth_small_no_gps"
+    definitions = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+    if any(fixture.scope == "module" for defs in definitions.values() for fixture in defs):
+        return item.module.__name__
+    return None
+
 
 @pytest.fixture(scope="session")
 def synth_small(tmp_path_factory):
