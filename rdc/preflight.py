@@ -231,6 +231,19 @@ def memory_bytes() -> tuple[float, float]:
     return values.get("MemTotal", 0.0), values.get("MemAvailable", values.get("MemFree", 0.0))
 
 
+def written_bytes(folders: list[Path]) -> float:
+    """The disk the files under `folders` take (a finished or resumed run's part of the estimate)."""
+    total = 0
+    for folder in folders:
+        for root, _, names in os.walk(folder):
+            for name in names:
+                try:
+                    total += os.lstat(os.path.join(root, name)).st_blocks * 512
+                except OSError:
+                    continue
+    return float(total)
+
+
 def free_disk_bytes(folder: Path) -> float:
     folder = Path(folder).resolve()
     while not folder.exists():
@@ -302,6 +315,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
             "steps_gb": steps_gb,
             "cores": cores,
             "free_gb": free_disk_bytes(Path(config["workspace"])) / GB, "memory_total_gb": total_memory / GB,
+            "written_gb": written_bytes([Path(config["workspace"]), Path(config["output"])]) / GB,
             "memory_available_gb": available_memory / GB, "mesh_points": mesh_points, "cloud_points": cloud_points}
 
 
@@ -387,13 +401,16 @@ def preflight(config: dict, quiet: bool = False) -> Report:
                    f"{sum(g['photos'] for g in groups)} photos, {len(videos)} video(s) "
                    f"({human(sum(v['frames'] for v in videos))} frames)")
     report.sections.append((f"estimates for this machine ({e['cores']} cores, {e['memory_total_gb']:.0f} GB)", [
-        f"disk: {e['disk_gb']:.1f} GB (workspace + output; {e['free_gb']:.0f} GB free)",
+        f"disk: {e['disk_gb']:.1f} GB (workspace + output; "
+        + (f"{e['written_gb']:.1f} GB of it already written; " if e["written_gb"] >= 0.05 else "")
+        + f"{e['free_gb']:.0f} GB free)",
         f"memory: {e['memory_gb']:.1f} GB at the peak ({max(e['steps_gb'], key=e['steps_gb'].get)}; the occlusion "
         f"mesh of ~{human(e['mesh_points'])} points; {e['memory_available_gb']:.0f} GB available)",
         f"time: about {duration(e['time_s'])} for a full run"]))
-    if e["disk_gb"] > e["free_gb"]:
-        report.errors.append(f"the run needs about {e['disk_gb']:.0f} GB and {config['workspace']} has "
-                             f"{e['free_gb']:.0f} GB free: free space, or set export.output_width")
+    if e["disk_gb"] - e["written_gb"] > e["free_gb"]:  # what a resumed run has written is already there
+        report.errors.append(f"the run needs about {e['disk_gb'] - e['written_gb']:.0f} GB more and "
+                             f"{config['workspace']} has {e['free_gb']:.0f} GB free: free space, or set "
+                             "export.output_width")
     if e["memory_total_gb"] and e["memory_gb"] > e["memory_available_gb"]:
         step = max(e["steps_gb"], key=e["steps_gb"].get)
         remedy = ("lower occlusion_mesh.memory_gb (smaller tiles) or raise occlusion_mesh.mesh_resolution_m"

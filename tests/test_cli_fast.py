@@ -141,3 +141,25 @@ def test_check_names_the_step_whose_memory_the_machine_lacks(tmp_path):
     if memory_bytes()[1] < 30e9:
         warning = next(line for line in result.stdout.splitlines() if "may need" in line)
         assert warning.startswith("warning: register_lidar may need") and "prepare_lidar.voxel_size_m" in warning
+
+
+def test_check_counts_what_a_resumed_run_has_written(tmp_path, monkeypatch):
+    """A run that stopped part way needs only the rest of its disk: rdc check (and rdc run's own
+    check) subtract what the workspace and the output already hold from the estimate."""
+    from rdc import preflight
+    from rdc.config import load_config
+
+    (tmp_path / "input" / "Lidar").mkdir(parents=True)
+    (tmp_path / "input" / "Lidar" / "scan.ply").write_text(
+        "ply\nformat binary_little_endian 1.0\nelement vertex 1000000\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n")
+    config = tmp_path / "scene.yaml"
+    config.write_text("input: input\nworkspace: workspace\noutput: output\n")
+    needed = preflight.preflight(load_config(config)).estimate["disk_gb"] * 1e9  # 60 bytes a point
+    monkeypatch.setattr(preflight, "free_disk_bytes", lambda folder: needed - 50e6)
+    first = preflight.preflight(load_config(config))
+    assert len(first.errors) == 1 and "GB more" in first.errors[0] and "workspace has 0 GB free" in first.errors[0]
+    (tmp_path / "workspace").mkdir()
+    (tmp_path / "workspace" / "cloud.ply").write_bytes(b"\1" * 55_000_000)
+    resumed = preflight.preflight(load_config(config))
+    assert resumed.errors == [] and "GB of it already written" in str(resumed)
