@@ -49,6 +49,8 @@ COST = {
     "register_s_per_check_point": 9.8e-8,  # ... a checked photo's renders of the scan, one per similarity judged
                                            # (the large preset: 30 photos checked in 78 s at 20M points)
     "render_s_per_frame_mpx": 0.30,     # occlusion + ground-truth depth of a frame
+    "render_s_per_frame_point": 1.16e-8,  # its first pass, the frames that see each scan point (the large
+                                          # preset: 5,060 frames in 19.5 min at 20M points)
     "export_s_per_frame_mpx": 0.32,     # copies, the visualization video
     "flow_s_per_pair_mpx": 0.09,        # render_flow, per frame pair and megapixel (118 pairs in 3.4 s)
     "mesh_s_per_point": 1.1e-4,         # occlusion mesh (benchmarks/scale.py, large preset: 6.7M mesh points 760 s)
@@ -268,6 +270,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     photos_px = [(g["photos"], float(np.prod(g["size"])) if g["size"] else 0.0,
                   g["size"][0] / g["size"][1] if g["size"] else 1.0) for g in groups]
     frame_px = sum(n * px for n, px, _ in videos_px + photos_px)
+    frames = sum(n for n, _, _ in videos_px + photos_px)
     sift_side = config.get("sfm", {}).get("max_image_size") or 1600
     sampled = config.get("sample_frames", {}).get("total_frames") or 200
     photo_count = sum(n for n, _, _ in photos_px)
@@ -306,7 +309,8 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
                           + verified * cloud_points * COST["register_s_per_check_point"]
                           + cloud_points * COST["register_s_per_point"],
         "occlusion_mesh": mesh_points * COST["mesh_s_per_point"],
-        "render_depth": frame_px / 1e6 * COST["render_s_per_frame_mpx"],
+        "render_depth": frame_px / 1e6 * COST["render_s_per_frame_mpx"]
+                        + frames * cloud_points * COST["render_s_per_frame_point"],
         "render_flow": video_px / 1e6 * len(strides) * COST["flow_s_per_pair_mpx"],
         "export": frame_px / 1e6 * export_factor * COST["export_s_per_frame_mpx"]}.items()}
     seconds = sum(steps_s.values())
