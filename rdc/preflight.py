@@ -319,7 +319,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
             "steps_gb": steps_gb,
             "cores": cores,
             "free_gb": free_disk_bytes(Path(config["workspace"])) / GB, "memory_total_gb": total_memory / GB,
-            "written_gb": written_bytes([Path(config["workspace"]), Path(config["output"])]) / GB,
+            "written_gb": written_bytes([Path(config[k]) for k in ("workspace", "output") if config.get(k)]) / GB,
             "memory_available_gb": available_memory / GB, "mesh_points": mesh_points, "cloud_points": cloud_points}
 
 

@@ -49,7 +49,8 @@ def _splat(columns, rows, depth, index, radius, width, height, zbuffer, winner):
         c0, r0, z = columns[i], rows[i], depth[i]
         for r in range(max(r0 - radius, 0), min(r0 + radius + 1, height)):
             for c in range(max(c0 - radius, 0), min(c0 + radius + 1, width)):
-                if z < zbuffer[r, c] or (z == zbuffer[r, c] and winner[r, c] >= 0 and index[i] < index[winner[r, c]]):
+                nearer = z < zbuffer[r, c]
+                if nearer or (z == zbuffer[r, c] and winner[r, c] >= 0 and index[i] < index[winner[r, c]]):
                     zbuffer[r, c] = z
                     winner[r, c] = i
 
