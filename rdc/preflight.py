@@ -58,7 +58,7 @@ COST = {
     "prepare_s_per_point": 7.2e-6,      # prepare_lidar: read, clean, write (20M points 144 s)
     "register_s_per_point": 1.39e-5,    # register_lidar's read of the scan and ICP: voxels, normals, ICP (the
                                         # large preset's 20M points: read 54 s, ICP 223 s)
-    "register_bytes_per_point": 264.0,  # its peak (20M points 6.2 GB since its views read the scan through an
+    "register_bytes_per_point": 232.0,  # its peak (20M points 5.6 GB since its views read the scan through an
                                         # index of blocks, a copy of the points and their order; 4.0 GB before)
     "register_photos_bytes": 0.45e9,    # its photos' renders and features (the small scene's step: 0.97 GB)
     "mesh_base_bytes_per_point": 280.0,  # occlusion mesh: points, rays, normals of the whole mesh input

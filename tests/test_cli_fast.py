@@ -140,7 +140,7 @@ def test_check_names_the_step_whose_memory_the_machine_lacks(tmp_path):
     assert result.returncode == 0 or (result.returncode == 2 and len(errors) == 1 and "GB free" in errors[0]), \
         result.stdout + result.stderr
     peak = next(line for line in result.stdout.splitlines() if line.strip().startswith("memory:"))
-    assert "(register_lidar;" in peak  # 264 bytes a point beside the mesh's 8 GB tile budget
+    assert "(register_lidar;" in peak  # 232 bytes a point beside the mesh's 8 GB tile budget
     if memory_bytes()[1] < 30e9:
         warning = next(line for line in result.stdout.splitlines() if "may need" in line)
         assert warning.startswith("warning: register_lidar may need") and "prepare_lidar.voxel_size_m" in warning

@@ -93,13 +93,23 @@ class ScanTarget:
         self.full_xyz, self.spacing, self.voxel_m, self.max_nn = full_xyz, spacing, voxel_m, max_nn
         self.radius = normal_radius(spacing)
         self.origin = full_xyz.min(axis=0) - 0.5 * voxel_m
-        self._levels = {0: TargetLevel(*weighted_voxel_centroids(full_xyz, None, voxel_m, self.origin),
-                                       normal_radius(max(spacing, voxel_m)))}
-        self._tree = None
+        self._levels, self._tree = {}, None
+        self._base()
+
+    def _base(self) -> "TargetLevel":
+        if 0 not in self._levels:
+            self._levels[0] = TargetLevel(*weighted_voxel_centroids(self.full_xyz, None, self.voxel_m, self.origin),
+                                          normal_radius(max(self.spacing, self.voxel_m)))
+        return self._levels[0]
+
+    def release(self) -> None:
+        """Frees the subsamples and the search tree (made again if asked for): the ICP's, which at 20M
+        points hold about 2.7 GB that the photos' renders after it do not need."""
+        self._levels, self._tree = {}, None
 
     @property
     def cloud(self) -> o3d.geometry.PointCloud:
-        return self._levels[0].cloud
+        return self._base().cloud
 
     def __getattr__(self, name):
         if name.startswith("_"):
@@ -110,8 +120,10 @@ class ScanTarget:
         """The subsample a stage of that correspondence distance runs on: voxels of voxel_m x 2^k, the
         largest at most a quarter of the distance (as open3d's multi-scale ICP samples its stages)."""
         k = max(int(np.floor(np.log2(max(distance_m / (LEVEL_DISTANCE_VOXELS * self.voxel_m), 1.0)))), 0)
+        if k == 0:
+            return self._base()
         if k not in self._levels:
-            finer = self.level(distance_m / 2) if k > 1 else self._levels[0]
+            finer = self.level(distance_m / 2) if k > 1 else self._base()
             voxel = self.voxel_m * 2 ** k
             self._levels[k] = TargetLevel(*weighted_voxel_centroids(finer.xyz, finer.weights, voxel, self.origin),
                                           normal_radius(max(self.spacing, voxel)))

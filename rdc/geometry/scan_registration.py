@@ -174,6 +174,7 @@ def refine(source_xyz, target, init, section, spacing, photos, scan, options, re
             results["icp"], details = fine_registration(source_xyz, target, np.asarray(init, float), section, spacing,
                                                         progress)
             report.update(details)
+            getattr(target, "release", lambda: None)()  # the photos render the scan next, not the ICP's target
         except UserError as error:
             if scan is None:
                 raise
