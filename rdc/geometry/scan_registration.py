@@ -81,7 +81,8 @@ def fine_registration(source_xyz: np.ndarray, target, init: np.ndarray, section:
                             f"{result.fitness:.3f}): no overlap between the cloud and the reconstruction? "
                             "Check registration/report.png, or give register_lidar.manual_matrix")
         transform = np.asarray(result.transformation)
-    whole = None if levels else (np.asarray(target.points), np.asarray(target.normals), cKDTree(target.points))
+    whole = None if levels else (np.asarray(target.points), np.asarray(target.normals),
+                                 cKDTree(np.asarray(target.points)))
     full_within = 2 * section["final_distance_m"] if levels else -np.inf
     for distance in plane_stages:
         if distance <= full_within:
