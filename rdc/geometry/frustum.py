@@ -246,24 +246,8 @@ def pixels_in_image(xyz, rotation, translation, min_depth, radius2, kind, params
     inside the normalized radius sqrt(radius2), whose pixel (floored) lies in the image: one pass
     to count, one to fill, so that a scan of 20M points needs no array of its size (a view of it
     then costs 0.1 s, not 2 s)."""
-    count = 0
-    for i in range(len(xyz)):
-        inside, _, _, _ = _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width,
-                                          height)
-        if inside:
-            count += 1
-    index = np.empty(count, np.int64)
-    columns = np.empty(count, np.int64)
-    rows = np.empty(count, np.int64)
-    depth = np.empty(count, np.float32)
-    k = 0
-    for i in range(len(xyz)):
-        inside, u, v, z = _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, params, width,
-                                          height)
-        if inside:
-            index[k], columns[k], rows[k], depth[k] = i, int(u), int(v), z
-            k += 1
-    return index, columns, rows, depth
+    return _pixels_in_ranges(xyz, np.zeros(0, np.int64), np.zeros(1, np.int64), np.full(1, len(xyz), np.int64),
+                             rotation, translation, min_depth, radius2, kind, params, width, height)
 
 
 @numba.njit(cache=True)
@@ -272,9 +256,18 @@ def pixels_in_blocks(xyz, order, starts, ends, blocks, rotation, translation, mi
     """pixels_in_image over `blocks` of a PointIndex (`xyz` and `order` its own), the index into the
     cloud: the same points, pixels and depths as pixels_in_image of the cloud where the blocks cover
     every point in view, in block order."""
+    return _pixels_in_ranges(xyz, order, starts[blocks], ends[blocks], rotation, translation, min_depth, radius2,
+                             kind, params, width, height)
+
+
+@numba.njit(cache=True)
+def _pixels_in_ranges(xyz, order, starts, ends, rotation, translation, min_depth, radius2, kind, params, width,
+                      height):
+    """The points xyz[starts[r]:ends[r]] of each range r that project into the image, their index
+    order[k] (k itself where `order` is empty)."""
     count = 0
-    for b in blocks:
-        for k in range(starts[b], ends[b]):
+    for r in range(len(starts)):
+        for k in range(starts[r], ends[r]):
             inside, _, _, _ = _pixel_in_image(xyz, k, rotation, translation, min_depth, radius2, kind, params,
                                               width, height)
             if inside:
@@ -284,12 +277,13 @@ def pixels_in_blocks(xyz, order, starts, ends, blocks, rotation, translation, mi
     rows = np.empty(count, np.int64)
     depth = np.empty(count, np.float32)
     n = 0
-    for b in blocks:
-        for k in range(starts[b], ends[b]):
+    for r in range(len(starts)):
+        for k in range(starts[r], ends[r]):
             inside, u, v, z = _pixel_in_image(xyz, k, rotation, translation, min_depth, radius2, kind, params,
                                               width, height)
             if inside:
-                index[n], columns[n], rows[n], depth[n] = order[k], int(u), int(v), z
+                index[n] = order[k] if len(order) else k
+                columns[n], rows[n], depth[n] = int(u), int(v), z
                 n += 1
     return index, columns, rows, depth
 
