@@ -319,7 +319,6 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
             "steps_gb": steps_gb,
             "cores": cores,
             "free_gb": free_disk_bytes(Path(config["workspace"])) / GB, "memory_total_gb": total_memory / GB,
-            "written_gb": written_bytes([Path(config[k]) for k in ("workspace", "output") if config.get(k)]) / GB,
             "memory_available_gb": available_memory / GB, "mesh_points": mesh_points, "cloud_points": cloud_points}
 
 
@@ -401,6 +400,10 @@ def preflight(config: dict, quiet: bool = False) -> Report:
     if not groups and not videos:
         report.warnings.append(f"{source}: no photo in Pictures/ and no video in Videos/: nothing to reconstruct")
     e = report.estimate = estimate(clouds, groups, videos, config)
+    # what a stopped run has already written is there: walked (every file of a large workspace) only
+    # where the whole run's estimate does not fit
+    e["written_gb"] = (written_bytes([Path(config[k]) for k in ("workspace", "output") if config.get(k)]) / GB
+                       if e["disk_gb"] > e["free_gb"] else 0.0)
     e["inputs"] = (f"{len(clouds)} cloud(s) ({human(e['cloud_points'])} points), "
                    f"{sum(g['photos'] for g in groups)} photos, {len(videos)} video(s) "
                    f"({human(sum(v['frames'] for v in videos))} frames)")
@@ -411,7 +414,7 @@ def preflight(config: dict, quiet: bool = False) -> Report:
         f"memory: {e['memory_gb']:.1f} GB at the peak ({max(e['steps_gb'], key=e['steps_gb'].get)}; the occlusion "
         f"mesh of ~{human(e['mesh_points'])} points; {e['memory_available_gb']:.0f} GB available)",
         f"time: about {duration(e['time_s'])} for a full run"]))
-    if e["disk_gb"] - e["written_gb"] > e["free_gb"]:  # what a resumed run has written is already there
+    if e["disk_gb"] - e["written_gb"] > e["free_gb"]:
         report.errors.append(f"the run needs about {e['disk_gb'] - e['written_gb']:.0f} GB more and "
                              f"{config['workspace']} has {e['free_gb']:.0f} GB free: free space, or set "
                              "export.output_width")
