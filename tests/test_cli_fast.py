@@ -122,16 +122,21 @@ def test_a_partial_read_digest_is_imported_from_where_it_is_defined(tmp_path):
                                    f"sfm.partial_reads[0][1]({str(tmp_path)!r})") == []
 
 
+def header_only_scan(input_folder: Path, points: int) -> None:
+    """input/Lidar/scan.ply with a PLY header of `points` points and no data (rdc check reads headers only)."""
+    (input_folder / "Lidar").mkdir(parents=True)
+    (input_folder / "Lidar" / "scan.ply").write_text(
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {points}\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n")
+
+
 def test_check_names_the_step_whose_memory_the_machine_lacks(tmp_path):
     """A scan too large for this machine's memory (a PLY header of 200M points: rdc check reads headers
     only): the peak is a step that holds the whole cloud, not the mesh, which its budget bounds; the
     warning names that step and what to do."""
     from rdc.preflight import memory_bytes
 
-    (tmp_path / "input" / "Lidar").mkdir(parents=True)
-    (tmp_path / "input" / "Lidar" / "scan.ply").write_text(
-        "ply\nformat binary_little_endian 1.0\nelement vertex 200000000\nproperty float x\nproperty float y\n"
-        "property float z\nend_header\n")
+    header_only_scan(tmp_path / "input", 200_000_000)
     config = tmp_path / "scene.yaml"
     config.write_text("input: input\n")
     result = rdc("check", "--config", str(config))
@@ -152,10 +157,7 @@ def test_check_counts_what_a_resumed_run_has_written(tmp_path, monkeypatch):
     from rdc import preflight
     from rdc.config import load_config
 
-    (tmp_path / "input" / "Lidar").mkdir(parents=True)
-    (tmp_path / "input" / "Lidar" / "scan.ply").write_text(
-        "ply\nformat binary_little_endian 1.0\nelement vertex 1000000\nproperty float x\nproperty float y\n"
-        "property float z\nend_header\n")
+    header_only_scan(tmp_path / "input", 1_000_000)
     config = tmp_path / "scene.yaml"
     config.write_text("input: input\nworkspace: workspace\noutput: output\n")
     needed = preflight.preflight(load_config(config)).estimate["disk_gb"] * 1e9  # 60 bytes a point
