@@ -25,13 +25,14 @@ def b_from_a(cam_from_world_a: np.ndarray, cam_from_world_b: np.ndarray) -> np.n
 
 
 @lru_cache(maxsize=8)
-def _rays_and_radius(camera: CameraModel) -> tuple[np.ndarray, float]:
-    """Every pixel centre's ray (H, W, 3, z = 1) and the largest squared normalized radius they reach:
-    beyond it a lens model folds back, so points out there must not be projected into the image."""
+def _rays_and_radius(camera: CameraModel) -> tuple[np.ndarray, np.ndarray, float]:
+    """Every pixel centre's ray (H, W, 3, z = 1), where it is finite (H, W), and the largest squared
+    normalized radius they reach: beyond it a lens model folds back, so points out there must not
+    be projected into the image."""
     rays = camera.pixel_rays()
     finite = np.isfinite(rays).all(axis=2)
     radius2 = float((rays[finite, 0] ** 2 + rays[finite, 1] ** 2).max())
-    return rays, radius2 * 1.0001
+    return rays, finite, radius2 * 1.0001
 
 
 def pixel_centres(height: int, width: int) -> np.ndarray:
@@ -45,8 +46,8 @@ def rigid_flow(depth_m: np.ndarray, camera_a: CameraModel, camera_b: CameraModel
     """(H, W, 2) float32 flow in pixels from a to b, NaN where a has no depth or the moved point
     falls behind b, outside its image, or does not agree within `relative_tolerance` with b's
     occlusion depth (`occlusion_b`: camera z, 0 = nothing: then unknown, dropped; None: no check)."""
-    rays, _ = _rays_and_radius(camera_a)
-    has_depth = np.isfinite(depth_m) & (depth_m > 0) & np.isfinite(rays).all(axis=2)
+    rays, finite, _ = _rays_and_radius(camera_a)
+    has_depth = np.isfinite(depth_m) & (depth_m > 0) & finite
     rows, cols = np.nonzero(has_depth)
     points_a = rays[rows, cols] * depth_m[rows, cols, None].astype(np.float64)
     points_b = points_a @ b_from_a_pose[:, :3].T + b_from_a_pose[:, 3]
@@ -60,7 +61,7 @@ def rigid_flow(depth_m: np.ndarray, camera_a: CameraModel, camera_b: CameraModel
 def project_seen(points_b: np.ndarray, camera_b: CameraModel, occlusion_b: np.ndarray | None,
                  relative_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) pixel positions in b (NaN where not projected) and which points b sees there."""
-    _, radius2 = _rays_and_radius(camera_b)
+    *_, radius2 = _rays_and_radius(camera_b)
     z = points_b[:, 2]
     in_front = z > MIN_DEPTH_M
     safe_z = np.where(in_front, z, 1.0)
