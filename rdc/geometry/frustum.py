@@ -242,8 +242,9 @@ def _pixel_in_image(xyz, i, rotation, translation, min_depth, radius2, kind, par
 
 @numba.njit(cache=True)
 def pixels_in_image(xyz, rotation, translation, min_depth, radius2, kind, params, width, height):
-    """(index, column, row, depth as float32) of the points in front of the camera (z > min_depth),
-    inside the normalized radius sqrt(radius2), whose pixel (floored) lies in the image: one pass
+    """(index, column, row, depth as float32, u, v as float32) of the points in front of the camera
+    (z > min_depth), inside the normalized radius sqrt(radius2), whose pixel (floored: column, row;
+    u, v the point's own) lies in the image: one pass
     to count, one to fill, so that a scan of 20M points needs no array of its size (a view of it
     then costs 0.1 s, not 2 s)."""
     return _pixels_in_ranges(xyz, np.zeros(0, np.int64), np.zeros(1, np.int64), np.full(1, len(xyz), np.int64),
@@ -276,6 +277,8 @@ def _pixels_in_ranges(xyz, order, starts, ends, rotation, translation, min_depth
     columns = np.empty(count, np.int64)
     rows = np.empty(count, np.int64)
     depth = np.empty(count, np.float32)
+    u_px = np.empty(count, np.float32)
+    v_px = np.empty(count, np.float32)
     n = 0
     for r in range(len(starts)):
         for k in range(starts[r], ends[r]):
@@ -283,9 +286,9 @@ def _pixels_in_ranges(xyz, order, starts, ends, rotation, translation, min_depth
                                               width, height)
             if inside:
                 index[n] = order[k] if len(order) else k
-                columns[n], rows[n], depth[n] = int(u), int(v), z
+                columns[n], rows[n], depth[n], u_px[n], v_px[n] = int(u), int(v), z, u, v
                 n += 1
-    return index, columns, rows, depth
+    return index, columns, rows, depth, u_px, v_px
 
 
 @numba.njit(cache=True)

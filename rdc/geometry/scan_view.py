@@ -56,6 +56,28 @@ def _splat(columns, rows, depth, index, radius, width, height, zbuffer, winner):
 
 
 @numba.njit(cache=True)
+def _centre_wins(columns, rows, depth, u_px, v_px, radius, relative_tolerance, zbuffer, winner):
+    """After _splat: each pixel shown by the point nearest its centre of those on its visible surface
+    (within `relative_tolerance` behind its nearest point), not by the nearest in depth: of the many
+    points in a pixel of a receding surface, the nearest lies at the pixel's near edge, and the
+    texture would move by up to half a pixel (the squares' half-size more)."""
+    height, width = zbuffer.shape
+    nearest = zbuffer.copy()
+    best = np.full((height, width), np.inf)
+    for i in range(len(depth)):
+        c0, r0, z = columns[i], rows[i], depth[i]
+        for r in range(max(r0 - radius, 0), min(r0 + radius + 1, height)):
+            for c in range(max(c0 - radius, 0), min(c0 + radius + 1, width)):
+                if z > nearest[r, c] * (1.0 + relative_tolerance):
+                    continue
+                d2 = (c + 0.5 - u_px[i]) ** 2 + (r + 0.5 - v_px[i]) ** 2
+                if d2 < best[r, c]:
+                    best[r, c] = d2
+                    zbuffer[r, c] = z
+                    winner[r, c] = i
+
+
+@numba.njit(cache=True)
 def _fill_holes(zbuffer, winner, reach):
     """Empty pixels take the nearest point within `reach` pixels (the scan's gaps, not its edges:
     a pixel fills only when points surround it on both sides along a row or a column)."""
@@ -90,6 +112,16 @@ def splat_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: 
     return int(np.clip(np.ceil(0.5 * focal_px * spacing_m / max(depth_m, 1e-6)), 0, max_radius))
 
 
+def cover_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: int = 4) -> int:
+    """The smallest half-size whose squares still cover the pixels between neighbouring points: none
+    where the points lie a pixel apart or closer. A wider square lets the nearest of many points win
+    a pixel that another point's centre falls in: on a surface receding from the camera (the ground
+    seen from a drone) the texture then moves towards the far side by up to the half-size, and every
+    feature matched against the render with it (1-3 px at 40 m: the camera's focal length and
+    principal point drift to follow it)."""
+    return int(np.clip(np.ceil(0.5 * focal_px * spacing_m / max(depth_m, 1e-6) - 0.5), 0, max_radius))
+
+
 MIN_DEPTH_M = 1e-3
 
 
@@ -116,10 +148,12 @@ def normalized_view(camera: CameraModel, margin: float = 1e-3):
     return x_bounds, y_bounds, float(max(x * x for x in x_bounds) + max(y * y for y in y_bounds))
 
 
-def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, indexed: bool = True):
+def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, indexed: bool = True,
+              subpixel: bool = False):
     """(columns, rows, depth float32, index into xyz) of the points in front of the camera, inside
     the cone of its image's corners, whose pixel lies in the image: in one numba pass for the models
-    it projects as pycolmap does (over the blocks of the view's frustum where the cloud is indexed)."""
+    it projects as pycolmap does (over the blocks of the view's frustum where the cloud is indexed);
+    with `subpixel`, their (u, v) pixel coordinates too."""
     rotation = np.ascontiguousarray(cam_from_world[:, :3], np.float64)
     translation = np.ascontiguousarray(cam_from_world[:, 3], np.float64)
     view = normalized_view(camera)
@@ -128,14 +162,15 @@ def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, 
         kind, params = PROJECTED_MODELS[camera.model], np.asarray(camera.params, np.float64)
         blocks = point_index(xyz) if view is not None and indexed else None
         if blocks is None:
-            index, columns, rows, depth = pixels_in_image(xyz, rotation, translation, MIN_DEPTH_M, radius2, kind,
-                                                          params, camera.width, camera.height)
+            index, columns, rows, depth, u_px, v_px = pixels_in_image(xyz, rotation, translation, MIN_DEPTH_M,
+                                                                      radius2, kind, params, camera.width,
+                                                                      camera.height)
         else:
             seen = blocks.visible(cam_from_world, view[0], view[1], MIN_DEPTH_M)
-            index, columns, rows, depth = pixels_in_blocks(blocks.xyz, blocks.order, blocks.starts, blocks.ends, seen,
-                                                           rotation, translation, MIN_DEPTH_M, radius2, kind,
-                                                           params, camera.width, camera.height)
-        return columns, rows, depth, index
+            index, columns, rows, depth, u_px, v_px = pixels_in_blocks(
+                blocks.xyz, blocks.order, blocks.starts, blocks.ends, seen, rotation, translation, MIN_DEPTH_M,
+                radius2, kind, params, camera.width, camera.height)
+        return (columns, rows, depth, index) + ((u_px, v_px) if subpixel else ())
     points_cam = xyz @ rotation.T + translation
     depth = points_cam[:, 2]
     in_cone = points_cam[:, 0] ** 2 + points_cam[:, 1] ** 2 <= radius2 * depth ** 2
@@ -145,20 +180,26 @@ def _in_image(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, 
               & (pixels[:, 1] < camera.height))
     pixels, index = pixels[inside], front[inside]
     return (pixels[:, 0].astype(np.int64), pixels[:, 1].astype(np.int64), points_cam[index, 2].astype(np.float32),
-            index)
+            index) + ((pixels[:, 0].astype(np.float32), pixels[:, 1].astype(np.float32)) if subpixel else ())
 
 
 def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, spacing_m: float,
-             leak_ratio: float, leak_window_factor: int = 2, smooth_only: bool = False, indexed: bool = True):
-    """(depth (H, W), index into xyz of the point seen at each pixel or -1, splat radius)."""
-    columns, rows, depth, index = _in_image(xyz, camera, cam_from_world, indexed)
+             leak_ratio: float, leak_window_factor: int = 2, smooth_only: bool = False, indexed: bool = True,
+             radius_of=splat_radius, centred: bool = False):
+    """(depth (H, W), index into xyz of the point seen at each pixel or -1, splat radius); with
+    `centred`, the point of the visible surface nearest each pixel's centre wins it (_centre_wins)."""
+    columns, rows, depth, index, *subpixel = _in_image(xyz, camera, cam_from_world, indexed, subpixel=centred)
     zbuffer = np.full((camera.height, camera.width), np.inf, np.float32)
     winner = np.full((camera.height, camera.width), -1, np.int64)
     radius = 0
     if len(depth):
         focal = float(camera.calibration_matrix()[0, 0])
-        radius = splat_radius(spacing_m, focal, float(np.median(depth)))
+        radius = radius_of(spacing_m, focal, float(np.median(depth)))
         _splat(columns, rows, depth, index, radius, camera.width, camera.height, zbuffer, winner)
+        if centred:
+            u_px, v_px = subpixel
+            # the depth a surface spans over a square, seen 70 deg off its normal (3 footprints a pixel)
+            _centre_wins(columns, rows, depth, u_px, v_px, radius, 3.0 * (2 * radius + 1) / focal, zbuffer, winner)
         window = leak_window_factor * (radius + 1) + 3
         nearest = cv2.erode(zbuffer, np.ones((window, window), np.uint8))
         with np.errstate(invalid="ignore"):
@@ -189,8 +230,11 @@ def render_scan(xyz: np.ndarray, rgb: np.ndarray, camera: CameraModel, cam_from_
                 spacing_m: float, leak_ratio: float = 0.05) -> ScanView:
     """Splat the points in front of the camera; a pixel whose depth lies more than `leak_ratio`
     behind the nearest depth around it is a point seen through a gap, and is emptied; gaps between
-    points are filled from their nearest neighbour."""
-    zbuffer, winner, radius = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio)
+    points are filled from their nearest neighbour. The squares only cover (cover_radius) and a pixel
+    shows the surface's point nearest its centre (_centre_wins): what is matched against a photo must
+    not move its texture."""
+    zbuffer, winner, radius = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio, radius_of=cover_radius,
+                                       centred=True)
     if (winner >= 0).any():
         zbuffer, winner = _fill_holes(zbuffer, winner, radius + 3)
     image = np.full((camera.height, camera.width, 3), 127, np.uint8)
