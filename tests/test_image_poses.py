@@ -55,6 +55,34 @@ def test_video_frames_follow_the_confirmed_frames_of_their_video(tmp_path):
     assert poses.unconfirmed() == ["pictures/p/a.jpg", names[4]]
 
 
+def test_a_camera_refined_against_the_scan_is_every_frame_of_its_sequence(tmp_path):
+    """A video frame whose intrinsics register_lidar refined gives them to every frame of its video
+    that has the same camera model and size (the frames between the SfM's), not to another video's
+    nor to an unconfirmed image's sequence; render_depth, render_flow and export read them here."""
+    from rdc.steps.render_depth import _frames
+
+    model = CameraModel("OPENCV", 640, 480, (480.0, 480.0, 320.0, 240.0, 0.0, 0.0, 0.0, 0.0))
+    refined = CameraModel("OPENCV", 640, 480, (481.0, 482.0, 318.0, 243.0, -0.08, 0.01, 0.0, 0.0))
+    entry = {**_entry("confirmed", np.eye(4)[:3]), "refined_camera": refined.to_dict()}
+    registration = _write_registration(tmp_path / "registration", {
+        "videos/street/frames/000010.jpg": entry,
+        "videos/other/frames/000010.jpg": _entry("confirmed", np.eye(4)[:3]),
+        "pictures/p/a.jpg": {**_entry("unconfirmed", None), "refined_camera": refined.to_dict()}})
+    poses = ScanPoses(registration)
+    assert poses.camera("videos/street/frames/000011.jpg", model) == refined
+    assert poses.camera("videos/other/frames/000011.jpg", model) == model
+    assert poses.camera("pictures/p/b.jpg", model) == model
+    assert poses.camera("videos/street/frames/000011.jpg", CameraModel("PINHOLE", 320, 240, (240.0, 240.0, 160.0, 120.0))) \
+        .model == "PINHOLE"
+    reconstruction = pycolmap.Reconstruction()
+    reconstruction.add_camera_with_trivial_rig(pycolmap.Camera(model="OPENCV", width=640, height=480,
+                                                               params=list(model.params), camera_id=1))
+    image = pycolmap.Image(name="videos/street/frames/000011.jpg", camera_id=1, image_id=1)
+    reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d())
+    frames = _frames(reconstruction, {image.name: np.eye(4)[:3]}, None, poses.camera)
+    assert frames[0][0] == "000011" and frames[0][1] == refined
+
+
 def test_a_rotation_correction_is_interpolated_along_the_video(tmp_path):
     """Frame 0 confirmed as the similarity put it, frame 8 turned 2 deg about the vertical: frame 4
     turns 1 deg and keeps its centre."""
@@ -183,3 +211,35 @@ def test_a_feature_is_lifted_onto_the_plane_of_the_scan_points_around_it():
     rays = np.asarray(camera.to_pycolmap().cam_from_img(pixels[ok]))
     cam = lifted @ rotation.T + pose[:, 3]
     np.testing.assert_allclose(cam[:, :2] / cam[:, 2:], rays, atol=1e-9)
+
+
+def test_a_render_of_points_denser_than_its_pixels_does_not_move_their_texture():
+    """The ground seen obliquely from 30 m, its points a third of a pixel apart: each pixel of the
+    render shows the point nearest its centre (what a photo shows there), where the nearest in depth
+    of the points around it lies below it (the texture moved up by up to a pixel, and every feature
+    matched against it)."""
+    from rdc.geometry import scan_view
+    from rdc.geometry.poses import look_at
+
+    rng = np.random.default_rng(5)
+    xyz = np.c_[rng.uniform(-40, 40, (2, 1_500_000)).T, np.zeros(1_500_000)]
+    centre = np.array([0.0, -30.0, 30.0])
+    rotation = look_at(centre, np.zeros(3))
+    pose = np.c_[rotation, -rotation @ centre]
+    camera = CameraModel("PINHOLE", 320, 240, (250.0, 250.0, 160.0, 120.0))
+    spacing = 80 / np.sqrt(1_500_000)
+
+    def offset_px(winner):
+        rows, cols = np.nonzero(winner >= 0)
+        projected = camera.project(xyz[winner[rows, cols]] @ rotation.T + pose[:, 3])
+        return projected - np.c_[cols + 0.5, rows + 0.5], len(rows) / winner.size
+
+    view = scan_view.render_scan(xyz, np.full((len(xyz), 3), 0.5), camera, pose, spacing)
+    offset, covered = offset_px(view.winner)
+    # measured: 91 % covered (the far edge of the ground is beyond the image's top), mean offset
+    # (-0.001, -0.008) px, 99 % within 0.47 px (the pixels filled between points up to 1.5 px)
+    assert covered > 0.85 and np.abs(offset.mean(axis=0)).max() < 0.05
+    assert np.percentile(np.abs(offset), 99, axis=0).max() <= 0.5
+    _, wide, _ = scan_view._zbuffer(xyz, camera, pose, spacing, 0.05, radius_of=scan_view.splat_radius)
+    wide_offset, _ = offset_px(wide)
+    assert wide_offset[:, 1].mean() > 0.4  # the point of the row below, nearer, wins: its pixel is lower

@@ -52,7 +52,7 @@ def test_a_camera_seeing_only_fixed_scan_points_lands_on_its_true_pose():
     xyz, truth = _scene(images=2)
     evidence = {n: _evidence(p, xyz, rng, 0.0, np.arange(200)) for n, p in truth.items()}
     starts = {n: _perturbed(p, rng) for n, p in truth.items()}
-    adjusted = ja.adjust({n: CAMERA for n in truth}, starts, evidence, [], np.zeros((0, 3)))
+    adjusted, _ = ja.adjust({n: CAMERA for n in truth}, starts, evidence, [], np.zeros((0, 3)))
     for name, pose in truth.items():
         assert np.linalg.norm(camera_center(adjusted[name]) - camera_center(pose)) < 1e-6
         assert rotation_angle_deg(adjusted[name][:, :3], pose[:, :3]) < 1e-5
@@ -122,7 +122,7 @@ def test_tracks_between_the_images_beat_each_image_posed_alone_on_noisy_scan_cor
         alone[name] = np.asarray(pose)
     tracks = [[(n, _project(truth[n], xyz[[k]])[0] + rng.normal(0, 0.3, 2)) for n in names] for k in range(400, 800)]
     points, tracks = ja.triangulate(tracks, {n: CAMERA for n in names}, alone)
-    adjusted = ja.adjust({n: CAMERA for n in names}, alone, evidence, tracks, points)
+    adjusted, _ = ja.adjust({n: CAMERA for n in names}, alone, evidence, tracks, points)
     def off(poses):
         return np.array([np.linalg.norm(camera_center(poses[n]) - camera_center(truth[n])) for n in names])
 
@@ -155,3 +155,46 @@ def test_an_adjusted_pose_the_held_out_correspondences_disagree_with_is_not_take
     assert report["taken"] == 4 and [p.adjusted for p in images] == [True, True, False, True, True]
     assert "not taken" in images[2].adjustment and images[2].unadjusted_error_px is not None
     assert "evidence" not in images[0].as_dict() and images[0].as_dict()["adjusted"] is True
+
+
+def test_a_camera_whose_focal_length_is_off_gets_it_back_from_the_scan(tmp_path):
+    """The SfM's camera has its focal length 1 % long (the large preset's SfM: 0.1-0.5 %) and its
+    images stand where the similarity put them, here their true poses: their held-out
+    correspondences disagree with the wrong focal length (0.9 px), and adjusted with the
+    intrinsics free the focal length comes back, the poses stay. With the intrinsics fixed the
+    poses move along their axes to follow it. Images each posed alone with the wrong focal length
+    already fit their correspondences (0.27 px): nothing contradicts it, and it is kept."""
+    rng = np.random.default_rng(6)
+    xyz, truth = _scene(images=5, points=800)
+    names = sorted(truth)
+    wrong = CameraModel("PINHOLE", 640, 480, (505.0, 505.0, 320.0, 240.0))
+    placed, alone = [], []
+    for k, name in enumerate(names):
+        evidence = _evidence(truth[name], xyz, rng, 0.2, np.arange(120) + 120 * k)
+        evidence.camera = wrong
+        fitted, _ = its.pose_from_correspondences(evidence.fit2D, evidence.fit3D, wrong, 3.0, 10)
+        for images, start in ((placed, truth[name]), (alone, fitted)):
+            images.append(ImagePose(name, "confirmed", "", np.asarray(start)[:3].tolist(), 120, 96, 24, 0.5, None,
+                                    None, None, "scan", evidence=evidence))
+    tracks = [[(n, _project(truth[n], xyz[[k]])[0]) for n in names] for k in range(600, 800)]
+    database = _database(tmp_path / "database.db", names, tracks)
+
+    def off_mm(images):
+        return np.median([1000 * np.linalg.norm(camera_center(np.asarray(p.cam_from_lidar)) - camera_center(truth[p.name]))
+                          for p in images])
+
+    fixed = [ImagePose(**{**p.__dict__}) for p in placed]
+    adjust_jointly(fixed, database, 3.0)
+    report = adjust_jointly(placed, database, 3.0, frozenset(names), only_free=True)
+    focal = report["cameras"][names[0]].params
+    print(f"\nfocal 505 -> {focal[0]:.2f}, {focal[1]:.2f}; held-out {report['unadjusted_error_px_median']:.2f} -> "
+          f"{report['held_out_error_px_median']:.2f} px; centres {off_mm(placed):.1f} mm, "
+          f"{off_mm(fixed):.1f} mm with the focal length fixed")
+    assert abs(focal[0] - 500.0) < 1.0 and abs(focal[1] - 500.0) < 1.0  # measured 500.42, 500.49
+    assert report["taken"] == 5 and report["intrinsics_refined"] == ["PINHOLE 640x480 f=505.0"]
+    assert all(p.evidence.camera.params[0] == focal[0] for p in placed)
+    assert off_mm(placed) < 3 and off_mm(fixed) > 5 * off_mm(placed)
+    assert all(p.evidence.camera == wrong for p in fixed)  # no camera named free: its intrinsics stay
+    report = adjust_jointly(alone, database, 3.0, frozenset(names), only_free=True)
+    assert report["tried"] == 0 and not report["cameras"] and "does not contradict" in report["intrinsics_kept"][
+        "PINHOLE 640x480 f=505.0"]

@@ -13,7 +13,7 @@ moved the pose by more than its.REUSE_RENDER_PX.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numba
 import numpy as np
@@ -50,6 +50,7 @@ class ImagePose:
     unadjusted_error_px: float | None = None  # held_out_error_px at the pose it had before the adjustment
     adjustment_moved_m: float | None = None  # the camera centre's move by the adjustment
     adjustment_moved_deg: float | None = None
+    refined_camera: dict | None = None  # its camera (full size) where the adjustment refined its intrinsics
     evidence: Evidence | None = field(default=None, repr=False, compare=False)  # its correspondences (not written)
 
     def as_dict(self) -> dict:
@@ -223,11 +224,28 @@ def not_posed(name: str, reason: str, count: int, status: str = "unconfirmed") -
     return ImagePose(name, status, reason, None, count, 0, 0, None, None, None, None)
 
 
-def adjust_jointly(images: list[ImagePose], database_path, threshold_px: float) -> dict:
-    """The confirmed images' poses adjusted jointly (rdc.geometry.joint_adjustment), each taken where
-    its held-out correspondences agree with it about as well as with the pose it had (within 0.5 px
-    in median and 5 points in share: their own noise on ~50 correspondences); the images are
-    changed in place. Returns the adjustment's figures for the report."""
+# A camera's intrinsics are refined against the scan only where the adjustment lowers its images'
+# held-out correspondences' median error by this share, together: the SfM's intrinsics then
+# contradict the scan (the large preset's three cameras, 0.1-0.5 % off: 42-56 %, and their images
+# came 85 -> 18 mm from the truth); where they agree with it, the scan's correspondences are
+# no better evidence than the SfM's (the small scene's: 2-18 %, and freed they got worse, 9 -> 15 mm)
+MIN_INTRINSICS_GAIN = 0.3
+
+
+def adjust_jointly(images: list[ImagePose], database_path, threshold_px: float,
+                   free: frozenset = frozenset(), only_free: bool = False) -> dict:
+    """The confirmed images' poses adjusted jointly (rdc.geometry.joint_adjustment), the intrinsics of
+    the images named in `free` with them (one camera per set of equal intrinsics). A camera keeps its
+    refined intrinsics where its images' held-out correspondences, all together, agree with them
+    about as well as before and their median error is MIN_INTRINSICS_GAIN lower; else the
+    adjustment is made again with that camera fixed. Then each image takes its adjusted pose where
+    its own held-out correspondences agree about as well (within 0.5 px in median and 5 points in
+    share: their own noise on ~50 correspondences); an image whose camera changed and that disagrees
+    is no longer confirmed (its old pose was fitted with the old intrinsics). With `only_free`, only
+    the images of the cameras refined are tried, the others keep their poses untried. The images are
+    changed in place (`evidence.camera`: the refined one). Returns the adjustment's figures for the
+    report, with `cameras` ({name: CameraModel at the matching size}) of the images whose
+    intrinsics changed."""
     posed = {p.name: p for p in images if p.status == "confirmed" and p.evidence is not None}
     if len(posed) < 2:
         return {"images": len(posed), "skipped": "fewer than two confirmed images"}
@@ -239,21 +257,65 @@ def adjust_jointly(images: list[ImagePose], database_path, threshold_px: float) 
     tracks = [[(n, xy * scale[n]) for n, xy in track]
               for track in joint_adjustment.tracks_from_database(database_path, names)]
     points, tracks = joint_adjustment.triangulate(tracks, cameras, poses)
-    adjusted = joint_adjustment.adjust(cameras, poses, {n: posed[n].evidence for n in names}, tracks, points)
-    for name in names:
-        _take_if_as_good(posed[name], adjusted[name], threshold_px)
+    evidence = {n: posed[n].evidence for n in names}
+    free_cameras = {cameras[n] for n in names if n in free}
+    rejected = {}
+    while True:
+        adjusted, refined = joint_adjustment.adjust(cameras, poses, evidence, tracks, points, frozenset(free_cameras))
+        refused = {camera: why for camera in free_cameras
+                   if (why := _intrinsics_refused([posed[n] for n in names if cameras[n] == camera], adjusted,
+                                                  refined, threshold_px))}
+        rejected.update({_camera_label(c): why for c, why in refused.items()})
+        free_cameras -= set(refused)
+        if not refused or (only_free and not free_cameras):
+            break
+    tried = [n for n in names if cameras[n] in free_cameras] if only_free else names
+    changed = {n: refined[n] for n in tried if cameras[n] in free_cameras and refined[n] != cameras[n]}
+    for name in tried:
+        _take_if_as_good(posed[name], adjusted[name], refined[name], threshold_px, name in changed)
     taken = [posed[n] for n in names if posed[n].adjusted]
     return {"images": len(names), "tracks": len(tracks), "observations": int(sum(len(t) for t in tracks)),
-            "taken": len(taken),
+            "tried": len(tried), "taken": len(taken),
             "moved_m_median": _median(np.array([p.adjustment_moved_m for p in taken])),
             "moved_deg_median": _median(np.array([p.adjustment_moved_deg for p in taken])),
             "held_out_error_px_median": _median(np.array([p.held_out_error_px for p in taken])),
-            "unadjusted_error_px_median": _median(np.array([p.unadjusted_error_px for p in taken]))}
+            "unadjusted_error_px_median": _median(np.array([p.unadjusted_error_px for p in taken])),
+            "intrinsics_refined": sorted({_camera_label(cameras[n]) for n in changed}),
+            "intrinsics_kept": rejected,
+            "cameras": {n: camera for n, camera in changed.items() if posed[n].status == "confirmed"}}
 
 
-def _take_if_as_good(image: ImagePose, adjusted: np.ndarray, threshold_px: float) -> None:
+def _camera_label(camera) -> str:
+    return f"{camera.model} {camera.width}x{camera.height} f={camera.params[0]:.1f}"
+
+
+def _agreement(errors: list[np.ndarray], threshold_px: float) -> tuple[float, float | None]:
+    """(share within the threshold, median of those) over the images' held-out errors together."""
+    every = np.concatenate(errors) if errors else np.zeros(0)
+    return float((every <= threshold_px).mean()) if len(every) else 0.0, _median(every[every <= threshold_px])
+
+
+def _intrinsics_refused(images: list[ImagePose], adjusted: dict, refined: dict, threshold_px: float) -> str:
+    """Why a camera's refined intrinsics are not taken ("" where they are)."""
+    before = [joint_adjustment.held_out_errors(p.evidence, np.asarray(p.cam_from_lidar)) for p in images]
+    after = [joint_adjustment.held_out_errors(replace(p.evidence, camera=refined[p.name]), adjusted[p.name])
+             for p in images]
+    (share_before, median_before), (share_after, median_after) = (_agreement(e, threshold_px) for e in (before, after))
+    figures = (f"{share_after:.0%} of its {len(images)} images' held-out correspondences within {threshold_px:g} px, "
+               f"median {median_after or float('nan'):.2f} px, against {share_before:.0%}, "
+               f"{median_before or float('nan'):.2f} px")
+    if median_after is None or median_before is None or share_after < share_before - 0.05:
+        return f"they agree worse with its refined intrinsics ({figures})"
+    if median_after > (1 - MIN_INTRINSICS_GAIN) * median_before:
+        return f"the scan does not contradict its intrinsics: refined, {figures}"
+    return ""
+
+
+def _take_if_as_good(image: ImagePose, adjusted: np.ndarray, camera, threshold_px: float,
+                     camera_changed: bool) -> None:
     pose = np.asarray(image.cam_from_lidar, float)
-    before, after = (joint_adjustment.held_out_errors(image.evidence, p) for p in (pose, adjusted))
+    before = joint_adjustment.held_out_errors(image.evidence, pose)
+    after = joint_adjustment.held_out_errors(replace(image.evidence, camera=camera), adjusted)
     agree_before, agree_after = float((before <= threshold_px).mean()), float((after <= threshold_px).mean())
     median_before = _median(before[before <= threshold_px])
     median_after = _median(after[after <= threshold_px])
@@ -267,10 +329,15 @@ def _take_if_as_good(image: ImagePose, adjusted: np.ndarray, threshold_px: float
         image.adjustment = (f"not taken: its held-out correspondences agree worse with it ({agree_after:.0%} within "
                             f"{threshold_px:g} px, median {median_after or float('nan'):.2f} px, against "
                             f"{agree_before:.0%}, {median_before or float('nan'):.2f} px)")
+        if camera_changed:
+            image.status = "unconfirmed"
+            image.reason = (f"{image.adjustment.removeprefix('not taken: ')} after its camera's intrinsics were "
+                            "refined: its pose, fitted with the old ones, no longer holds")
         return
-    image.adjustment = "taken"
+    image.adjustment = "taken" + (" (with its camera's refined intrinsics)" if camera_changed else "")
     image.cam_from_lidar = adjusted[:3].tolist()
     image.held_out_error_px, image.held_out_agree = median_after, agree_after
+    image.evidence = replace(image.evidence, camera=camera)
 
 
 def summary(poses: list[ImagePose]) -> dict:

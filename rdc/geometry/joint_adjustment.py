@@ -1,12 +1,14 @@
 """Every confirmed image adjusted jointly against the scan and the other images, after each was posed
 on its own (rdc.geometry.image_poses): the registration is then no longer one rigid similarity.
 
-One robust bundle adjustment (COLMAP's, intrinsics fixed) over two kinds of evidence: the tracks
+One robust bundle adjustment (COLMAP's) over two kinds of evidence: the tracks
 between the images (the SfM's verified feature matches, triangulated at the images' current poses,
 points free) and each image's correspondences with the scan (the scan points fixed), those the image
 was posed on. The tracks hold the images together to the SfM's precision (under a pixel); the scan
-holds the whole in place. Each image's held-out correspondences, which neither its posing nor this
-adjustment saw, judge the adjusted pose against the one it had.
+holds the whole in place. The intrinsics of the cameras named free (those the user did not fix) are
+adjusted too: the SfM's own are off by a few tenths of a percent, which a pose alone can only
+follow by moving along its axis (decimetres from a drone). Each image's held-out correspondences,
+which neither its posing nor this adjustment saw, judge the adjusted pose against the one it had.
 """
 
 from __future__ import annotations
@@ -161,14 +163,17 @@ def _reprojection_errors(observations, points: np.ndarray, cameras: dict, poses:
     return errors
 
 
-def adjust(cameras: dict, poses: dict, evidence: dict, tracks: list, points: np.ndarray) -> dict:
-    """{name: cam_from_lidar 3x4} after one bundle adjustment of the images' poses and the tracks'
-    points, the scan's correspondences (`evidence[name].fit2D/fit3D`) fixed; intrinsics fixed.
-    `cameras`, `poses`, `tracks` ([(name, xy)] at the images' matching size) as triangulate's."""
+def adjust(cameras: dict, poses: dict, evidence: dict, tracks: list, points: np.ndarray,
+           free: frozenset = frozenset()) -> tuple[dict, dict]:
+    """({name: cam_from_lidar 3x4}, {name: CameraModel}) after one bundle adjustment of the images'
+    poses and the tracks' points, the scan's correspondences (`evidence[name].fit2D/fit3D`) fixed;
+    the intrinsics of the cameras in `free` (CameraModels, shared by every image that has one)
+    adjusted, the others fixed. `cameras`, `poses`, `tracks` ([(name, xy)] at the images' matching
+    size) as triangulate's."""
     names = sorted(poses)
     reconstruction, config = pycolmap.Reconstruction(), pycolmap.BundleAdjustmentConfig()
     keypoints, scan_rows, scan_xyz = _keypoints(names, tracks, evidence)
-    image_ids = _add_images(reconstruction, config, names, cameras, poses, keypoints)
+    image_ids = _add_images(reconstruction, config, names, cameras, poses, keypoints, free)
     counters = {name: 0 for name in names}
     for point, track in zip(points, tracks):
         colmap_track = pycolmap.Track()
@@ -184,12 +189,15 @@ def adjust(cameras: dict, poses: dict, evidence: dict, tracks: list, points: np.
         config.add_constant_point(reconstruction.add_point3D(xyz, colmap_track))
     options = pycolmap.BundleAdjustmentOptions()
     options.print_summary = False
-    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+    # a camera set constant in the config keeps all of its intrinsics whatever these say
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = True
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = LOSS_SCALE_PX
     options.ceres.solver_options.num_threads = 1  # the same poses every run (see rdc.geometry.refine)
     pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve()
-    return {name: np.asarray(reconstruction.image(image_ids[name]).cam_from_world().matrix()) for name in names}
+    images = {name: reconstruction.image(image_ids[name]) for name in names}
+    return ({name: np.asarray(image.cam_from_world().matrix()) for name, image in images.items()},
+            {name: CameraModel.from_pycolmap(reconstruction.camera(image.camera_id)) for name, image in images.items()})
 
 
 def _keypoints(names: list, tracks: list, evidence: dict) -> tuple[dict, list, np.ndarray]:
@@ -208,8 +216,10 @@ def _keypoints(names: list, tracks: list, evidence: dict) -> tuple[dict, list, n
     return keypoints, scan_rows, np.concatenate(scan_xyz) if scan_xyz else np.zeros((0, 3))
 
 
-def _add_images(reconstruction, config, names: list, cameras: dict, poses: dict, keypoints: dict) -> dict:
-    """{name: image id}: each image with its keypoints at its pose, its camera's intrinsics fixed."""
+def _add_images(reconstruction, config, names: list, cameras: dict, poses: dict, keypoints: dict,
+                free: frozenset = frozenset()) -> dict:
+    """{name: image id}: each image with its keypoints at its pose, its camera's intrinsics fixed
+    unless the camera is in `free`."""
     camera_ids: dict[CameraModel, int] = {}
     image_ids = {}
     for image_id, name in enumerate(names, start=1):
@@ -219,7 +229,8 @@ def _add_images(reconstruction, config, names: list, cameras: dict, poses: dict,
             colmap_camera.camera_id = len(camera_ids) + 1
             reconstruction.add_camera_with_trivial_rig(colmap_camera)
             camera_ids[camera] = colmap_camera.camera_id
-            config.set_constant_cam_intrinsics(colmap_camera.camera_id)
+            if camera not in free:
+                config.set_constant_cam_intrinsics(colmap_camera.camera_id)
         image = pycolmap.Image(name=name, keypoints=keypoints[name], camera_id=camera_ids[camera], image_id=image_id)
         reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(poses[name], float)[:3]))
         config.add_image(image_id)

@@ -3,7 +3,8 @@ own pose against the scan where register_lidar confirmed one (image_poses.json),
 image it could not confirm (no ground truth), and a video frame moved like the confirmed images of
 its video on either side of it (the correction interpolated along the video); the similarity
 (lidar_from_model.txt) alone where no image was posed on its own (a workspace from before, or
-`register_lidar.image_poses: false`)."""
+`register_lidar.image_poses: false`). A camera whose intrinsics register_lidar refined against the
+scan (an image's `refined_camera`) is every frame's of its sequence."""
 
 from __future__ import annotations
 
@@ -27,6 +28,18 @@ class ScanPoses:
         self.lidar_from_model = Sim3.from_matrix(np.loadtxt(registration_dir / "lidar_from_model.txt"))
         path = registration_dir / IMAGE_POSES
         self.images = json.loads(path.read_text())["images"] if path.is_file() else {}
+        self.refined_cameras = {_sequence(name): CameraModel.from_dict(entry["refined_camera"])
+                                for name, entry in sorted(self.images.items()) if entry.get("refined_camera")
+                                and entry["status"] == "confirmed"}
+
+    def camera(self, name: str, camera: CameraModel) -> CameraModel:
+        """The camera of image `name` (`camera`: the model's): its sequence's intrinsics refined
+        against the scan where register_lidar refined them for a camera like it."""
+        refined = self.refined_cameras.get(_sequence(name))
+        if refined is None or (refined.model, refined.width, refined.height) != (camera.model, camera.width,
+                                                                                  camera.height):
+            return camera
+        return refined
 
     def similarity_pose(self, cam_from_model: np.ndarray) -> np.ndarray:
         return self.lidar_from_model.transform_cam_from_world(cam_from_model)
@@ -83,8 +96,8 @@ class ScanPoses:
         model's (without the unconfirmed) and those posed against the scan with no model holding
         them (the SfM made none; image_poses.json carries their camera)."""
         poses = self.of_model(reconstruction, video=False)
-        frames = [(name, CameraModel.from_pycolmap(reconstruction.find_image_with_name(name).camera), pose)
-                  for name, pose in poses.items()]
+        frames = [(name, self.camera(name, CameraModel.from_pycolmap(reconstruction.find_image_with_name(name).camera)),
+                   pose) for name, pose in poses.items()]
         frames += [frame for frame in self.without_model() if frame[0] not in poses]
         groups: dict[str, list] = {}
         for frame in sorted(frames, key=lambda f: f[0]):
@@ -100,6 +113,11 @@ class ScanPoses:
 
     def unconfirmed(self) -> list[str]:
         return sorted(n for n, entry in self.images.items() if entry["status"] != "confirmed")
+
+
+def _sequence(name: str) -> str:
+    """An image's sequence: 'videos/<video>' or 'pictures/<group>'."""
+    return "/".join(Path(name).parts[:2])
 
 
 def _frame_order(name: str):

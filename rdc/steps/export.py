@@ -168,6 +168,8 @@ def video_sequences(ctx: Context, scan_poses: ScanPoses) -> list[dict]:
         frames = pd.read_csv(video_dir / "poses.csv", dtype={"name": str})
         reconstruction = pycolmap.Reconstruction(str(video_dir / "model"))
         camera = CameraModel.from_pycolmap(next(iter(reconstruction.cameras.values())))
+        if reconstruction.reg_image_ids():
+            camera = scan_poses.camera(reconstruction.image(min(reconstruction.reg_image_ids())).name, camera)
         in_scan = scan_poses.of_model(reconstruction, video=True)
         poses = [in_scan.get(image) for image in table.image]
         sequences.append(dict(name=video, names=table.name.tolist(), images=[ws / i for i in table.image],

@@ -188,7 +188,8 @@ def images_against_the_scan(ctx: Context, reconstruction, models: dict, scan: tu
     left_out = left_out_cameras(reconstruction, models)
     if left_out:
         images += pose_left_out(ctx, scan, sensor, images, left_out, options)
-    report["joint_adjustment"] = adjust_jointly(ctx, images, options,
+    report["joint_adjustment"] = adjust_jointly(ctx, images, options, free_intrinsics(reconstruction, models),
+                                                full_size_cameras(reconstruction),
                                                 placed_by_icp=chosen == "icp" and verdict["status"] == "strong")
     report["images"] = {**image_poses.summary(images), "left_out_by_the_sfm": sorted(left_out),
                         "carry_a_weak_similarity": carried}
@@ -245,21 +246,53 @@ def pose_images(ctx: Context, reconstruction: pycolmap.Reconstruction, scan: tup
     return list(ctx.progress(results, "images posed against the scan", total=len(units), unit="image"))
 
 
-def adjust_jointly(ctx: Context, images: list, options: dict, placed_by_icp: bool = False) -> dict:
+def free_intrinsics(reconstruction: pycolmap.Reconstruction, models: dict) -> frozenset:
+    """The images whose intrinsics the user did not fix (no camera.yaml, or its mode: prior)."""
+    fixed = set(models.get("fixed_cameras", []))
+    return frozenset(reconstruction.image(i).name for i in reconstruction.reg_image_ids()
+                     if reconstruction.image(i).camera_id not in fixed)
+
+
+def full_size_cameras(reconstruction: pycolmap.Reconstruction) -> dict:
+    """{image name: its camera (CameraModel) at its image's size}."""
+    return {reconstruction.image(i).name: CameraModel.from_pycolmap(reconstruction.image(i).camera)
+            for i in reconstruction.reg_image_ids()}
+
+
+def at_size(camera: CameraModel, like: CameraModel) -> CameraModel:
+    """`camera` (at the matching size) at the size of `like`."""
+    colmap_camera = camera.to_pycolmap()
+    colmap_camera.rescale(like.width, like.height)
+    return CameraModel.from_pycolmap(colmap_camera)
+
+
+def adjust_jointly(ctx: Context, images: list, options: dict, free: frozenset = frozenset(),
+                   full_size: dict | None = None, placed_by_icp: bool = False) -> dict:
     """The confirmed images adjusted together (image_poses.adjust_jointly) with the SfM's feature
-    tracks between them: its database's verified matches, there even where it made no model. Not
-    where the ICP placed the model and the photos confirmed it: the SfM's points on the scan are
-    then stronger evidence than the photos' correspondences with its renders (on the small scene,
-    drone photos 15 m away at 640 px, a pixel is 3 cm there: adjusted, the cameras were 14 mm from
-    the truth, median, against 12 mm, and 62 mm at worst against 28)."""
+    tracks between them: its database's verified matches, there even where it made no model; the
+    intrinsics of the cameras the user did not fix (`free`) with them. Where the ICP placed the
+    model and the photos confirmed it, the SfM's points on the scan are stronger evidence than the
+    photos' correspondences with its renders (on the small scene, drone photos 15 m away at 640 px,
+    a pixel is 3 cm there: adjusted with its intrinsics fixed, the cameras were 14 mm from the truth,
+    median, against 12 mm, and 62 mm at worst against 28): there only the images of the cameras whose
+    intrinsics the scan contradicts take it (image_poses.MIN_INTRINSICS_GAIN; the large preset's,
+    0.1-0.5 % off: its images 85 -> 18 mm from the truth, median)."""
     database = ctx.read("sfm") / "database.db"
     if not ctx.section["joint_adjustment"]:
         return {"skipped": "register_lidar.joint_adjustment: false"}
-    if placed_by_icp:
+    if placed_by_icp and not free:
         return {"skipped": "the ICP placed the model and the photos confirm it"}
     if not database.is_file():
         return {"skipped": f"no {database}"}
-    adjustment = image_poses.adjust_jointly(images, database, options["pnp_max_error_px"])
+    adjustment = image_poses.adjust_jointly(images, database, options["pnp_max_error_px"], free,
+                                            only_free=placed_by_icp)
+    by_name = {p.name: p for p in images}
+    for name, camera in adjustment.pop("cameras", {}).items():
+        by_name[name].refined_camera = at_size(camera, (full_size or {}).get(name, camera)).to_dict()
+    if adjustment.get("intrinsics_refined"):
+        log.info(f"intrinsics refined against the scan: {', '.join(adjustment['intrinsics_refined'])}")
+    for camera, why in adjustment.get("intrinsics_kept", {}).items():
+        log.warning(f"the intrinsics of {camera} kept as the SfM gave them: {why}")
     if "taken" in adjustment:
         log.info(f"{adjustment['images']} confirmed images adjusted together ({adjustment['tracks']} feature tracks "
                  f"between them): {adjustment['taken']} take the adjusted pose"

@@ -206,19 +206,23 @@ def sequences(ctx: Context, scan_poses: ScanPoses):
     an image register_lidar could not confirm against the scan has no frame (no ground truth)."""
     for model_dir in sorted(p / "model" for p in ctx.read("trajectories").iterdir() if (p / "model").is_dir()):
         reconstruction = pycolmap.Reconstruction(str(model_dir))
-        yield model_dir.parent.name, _frames(reconstruction, scan_poses.of_model(reconstruction, video=True), None)
+        yield model_dir.parent.name, _frames(reconstruction, scan_poses.of_model(reconstruction, video=True), None,
+                                             scan_poses.camera)
     model = pycolmap.Reconstruction(str(ctx.read("georegistered") / "model"))
     for group, frames in scan_poses.photo_groups(model).items():
         yield group, sorted((Path(name).stem, camera, pose) for name, camera, pose in frames)
 
 
-def _frames(reconstruction, poses: dict, prefix: str | None):
+def _frames(reconstruction, poses: dict, prefix: str | None, camera_of=lambda name, camera: camera):
+    """[(frame name, camera, cam_from_world)] of the model's images that have a pose, by name;
+    `camera_of(image name, the model's camera)`: the camera it is rendered with."""
     frames = []
     for image_id in reconstruction.reg_image_ids():
         image = reconstruction.image(image_id)
         if (prefix is not None and not image.name.startswith(prefix)) or image.name not in poses:
             continue
-        frames.append((Path(image.name).stem, CameraModel.from_pycolmap(image.camera), poses[image.name]))
+        frames.append((Path(image.name).stem, camera_of(image.name, CameraModel.from_pycolmap(image.camera)),
+                       poses[image.name]))
     return sorted(frames, key=lambda f: f[0])
 
 

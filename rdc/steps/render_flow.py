@@ -58,7 +58,8 @@ def video_frames(ctx: Context, scan_poses: ScanPoses) -> list[tuple[str, dict]]:
             image = reconstruction.image(image_id)
             name = Path(image.name).stem
             if name.isdigit() and image.name in poses and (depth_dir / f"{name}.npy").is_file():
-                frames[int(name)] = (name, CameraModel.from_pycolmap(image.camera), poses[image.name])
+                frames[int(name)] = (name, scan_poses.camera(image.name, CameraModel.from_pycolmap(image.camera)),
+                                     poses[image.name])
         out.append((video, frames))
     return out
 
