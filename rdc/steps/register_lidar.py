@@ -10,8 +10,9 @@ confirm it, else theirs. Verdict: each checked photo against the similarity fitt
 Then each image (photos and the videos' SfM frames) is posed against the scan rendered at its pose
 through the similarity (rdc.geometry.image_poses), and confirmed or not by correspondences it was
 not fitted on; the confirmed images are then adjusted together with the SfM's feature tracks between
-them (rdc.geometry.joint_adjustment) unless the ICP placed the model; a weak similarity stops the run
-(accept_weak) unless enough images confirm on their own.
+them (rdc.geometry.joint_adjustment), the intrinsics the user did not fix with them where the scan
+contradicts the SfM's (where the ICP placed the model, only those cameras' images); a weak
+similarity stops the run (accept_weak) unless enough images confirm on their own.
 
 Writes `registration/`: lidar_from_model.txt (4x4), image_poses.json (per image: cam_from_lidar and
 its evidence), reconstruction.ply (model points, model frame), reconstruction_in_lidar.ply,
