@@ -102,11 +102,13 @@ def test_tracks_join_the_verified_matches_across_image_pairs(tmp_path):
         database.write_two_view_geometry(first, second, geometry)
     database.close()
     names = [f"pictures/g/{k}.jpg" for k in range(3)]
+    before = path.read_bytes()
     tracks = ja.tracks_from_database(path, names)
     assert len(tracks) == 1  # 5 (image 1) - 5 - 6 and 5 - 7 (image 3): image 3 twice, dropped
     assert [(n, tuple(xy)) for n, xy in tracks[0]] == [(names[0], (0.0, 10.0)), (names[1], (20.0, 30.0)),
                                                          (names[2], (40.0, 50.0))]
     assert ja.database_sizes(path, names) == {n: (640, 480) for n in names}
+    assert path.read_bytes() == before  # the sfm step's output: COLMAP's open writes its schema to a copy
 
 
 def test_tracks_between_the_images_beat_each_image_posed_alone_on_noisy_scan_correspondences():

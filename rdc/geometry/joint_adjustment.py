@@ -13,7 +13,11 @@ which neither its posing nor this adjustment saw, judge the adjusted pose agains
 
 from __future__ import annotations
 
+import contextlib
+import shutil
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -37,12 +41,25 @@ class Evidence:
     held3D: np.ndarray
 
 
+@contextlib.contextmanager
+def read_only(database_path):
+    """The SfM's database opened on a copy: COLMAP's open writes to the file (its schema), even to
+    read it, and the database is the sfm step's output (changed, every step after it would rerun)."""
+    with tempfile.TemporaryDirectory(prefix="rdc-database-") as folder:
+        copy = Path(folder) / "database.db"
+        shutil.copyfile(database_path, copy)
+        database = pycolmap.Database.open(str(copy))
+        try:
+            yield database
+        finally:
+            database.close()
+
+
 def tracks_from_database(database_path, names: list[str]) -> list[list[tuple[str, np.ndarray]]]:
     """The tracks between `names` that the SfM's database holds: verified matches joined across image
     pairs ([(name, xy at the database camera's size)] per track); a track that meets one image twice
     is dropped (a chain of wrong matches)."""
-    database = pycolmap.Database.open(str(database_path))
-    try:
+    with read_only(database_path) as database:
         images = {image.image_id: image for image in database.read_all_images() if image.name in set(names)}
         keypoints = {i: np.asarray(database.read_keypoints(i))[:, :2] for i in images}
         pair_ids, geometries = database.read_two_view_geometries()
@@ -65,8 +82,6 @@ def tracks_from_database(database_path, names: list[str]) -> list[list[tuple[str
         members: dict[tuple[int, int], list[tuple[int, int]]] = {}
         for node in sorted(parent):
             members.setdefault(root(node), []).append(node)
-    finally:
-        database.close()
     tracks = []
     for nodes in members.values():
         seen = [image_id for image_id, _ in nodes]
@@ -77,16 +92,13 @@ def tracks_from_database(database_path, names: list[str]) -> list[list[tuple[str
 
 def database_sizes(database_path, names: list[str]) -> dict[str, tuple[int, int]]:
     """{name: (width, height)} of each image's camera in the SfM's database (its keypoints' frame)."""
-    database = pycolmap.Database.open(str(database_path))
-    try:
+    with read_only(database_path) as database:
         sizes = {}
         for image in database.read_all_images():
             if image.name in set(names):
                 camera = database.read_camera(image.camera_id)
                 sizes[image.name] = (camera.width, camera.height)
         return sizes
-    finally:
-        database.close()
 
 
 def triangulate(tracks: list, cameras: dict, poses: dict) -> tuple[np.ndarray, list]:
