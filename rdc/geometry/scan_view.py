@@ -196,10 +196,12 @@ def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, s
         focal = float(camera.calibration_matrix()[0, 0])
         radius = radius_of(spacing_m, focal, float(np.median(depth)))
         _splat(columns, rows, depth, index, radius, camera.width, camera.height, zbuffer, winner)
-        if centred:
+        if centred and radius == 0:
+            # where points are sparser than pixels the nearest keeps one coherent layer of a noisy scan
+            # (TUM's fused Kinect frames: 9 of 9 photos posed from the scanner's views, 0 of 9 with the
+            # centre's rule); the depth a surface spans over a pixel, seen 70 deg off its normal
             u_px, v_px = subpixel
-            # the depth a surface spans over a square, seen 70 deg off its normal (3 footprints a pixel)
-            _centre_wins(columns, rows, depth, u_px, v_px, radius, 3.0 * (2 * radius + 1) / focal, zbuffer, winner)
+            _centre_wins(columns, rows, depth, u_px, v_px, radius, 3.0 / focal, zbuffer, winner)
         window = leak_window_factor * (radius + 1) + 3
         nearest = cv2.erode(zbuffer, np.ones((window, window), np.uint8))
         with np.errstate(invalid="ignore"):
@@ -230,9 +232,9 @@ def render_scan(xyz: np.ndarray, rgb: np.ndarray, camera: CameraModel, cam_from_
                 spacing_m: float, leak_ratio: float = 0.05) -> ScanView:
     """Splat the points in front of the camera; a pixel whose depth lies more than `leak_ratio`
     behind the nearest depth around it is a point seen through a gap, and is emptied; gaps between
-    points are filled from their nearest neighbour. The squares only cover (cover_radius) and a pixel
-    shows the surface's point nearest its centre (_centre_wins): what is matched against a photo must
-    not move its texture."""
+    points are filled from their nearest neighbour. The squares only cover (cover_radius) and, where
+    points are denser than pixels, a pixel shows the surface's point nearest its centre
+    (_centre_wins): what is matched against a photo must not move its texture."""
     zbuffer, winner, radius = _zbuffer(xyz, camera, cam_from_world, spacing_m, leak_ratio, radius_of=cover_radius,
                                        centred=True)
     if (winner >= 0).any():
