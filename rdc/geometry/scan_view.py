@@ -113,16 +113,21 @@ def splat_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: 
 
 
 def cover_radius(spacing_m: float, focal_px: float, depth_m: float, max_radius: int = 4) -> int:
-    """The smallest half-size whose squares still cover the pixels between neighbouring points: none
-    where the points lie a pixel apart or closer. A wider square lets the nearest of many points win
-    a pixel that another point's centre falls in: on a surface receding from the camera (the ground
-    seen from a drone) the texture then moves towards the far side by up to the half-size, and every
-    feature matched against the render with it (1-3 px at 40 m: the camera's focal length and
-    principal point drift to follow it)."""
-    return int(np.clip(np.ceil(0.5 * focal_px * spacing_m / max(depth_m, 1e-6) - 0.5), 0, max_radius))
+    """splat_radius, but none where the points lie half a pixel apart or closer (four a pixel or
+    more: they cover it without squares). There a wider square lets the nearest of many points win a
+    pixel that another point's centre falls in: on a surface receding from the camera (the ground
+    seen from a drone) the texture then moves towards the far side by up to the half-size, and
+    every feature matched against the render with it (1-3 px at 40 m: the camera's focal length and
+    principal point drift to follow it). Closer to a pixel apart, squares stay: without them the
+    gaps of a scan that sparse let too much through (a photo of the small scene, 0.8 px: 48 PnP
+    inliers with squares, none without)."""
+    if focal_px * spacing_m / max(depth_m, 1e-6) <= 0.5:
+        return 0
+    return splat_radius(spacing_m, focal_px, depth_m, max_radius)
 
 
 MIN_DEPTH_M = 1e-3
+CENTRE_MAX_RADIUS = 0  # the centre's rule where squares are at most this wide (_zbuffer)
 
 
 def normalized_view(camera: CameraModel, margin: float = 1e-3):
@@ -196,7 +201,7 @@ def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, s
         focal = float(camera.calibration_matrix()[0, 0])
         radius = radius_of(spacing_m, focal, float(np.median(depth)))
         _splat(columns, rows, depth, index, radius, camera.width, camera.height, zbuffer, winner)
-        if centred and radius == 0:
+        if centred and radius <= CENTRE_MAX_RADIUS:
             # where points are sparser than pixels the nearest keeps one coherent layer of a noisy scan
             # (TUM's fused Kinect frames: 9 of 9 photos posed from the scanner's views, 0 of 9 with the
             # centre's rule); the depth a surface spans over a pixel, seen 70 deg off its normal
