@@ -168,14 +168,17 @@ def test_a_view_of_an_indexed_scan_renders_exactly_the_whole_scans_view(model, p
     camera = CameraModel(model, 640, 480, tuple(params))
     whole_pass = scan_view._in_image(xyz, camera, pose)
     whole_view = scan_view.render_scan(xyz, rgb, camera, pose, 0.2)
+    whole_fine = scan_view.render_scan(xyz, rgb, camera, pose, 0.02)  # no squares: the centre's point wins
     monkeypatch.setattr(frustum, "INDEX_MIN_POINTS", 1000)
     blocks = frustum.point_index(xyz)
     seen = blocks.visible(pose, *scan_view.normalized_view(camera)[:2], scan_view.MIN_DEPTH_M)
     indexed_pass = scan_view._in_image(xyz, camera, pose)
     indexed_view = scan_view.render_scan(xyz, rgb, camera, pose, 0.2)
+    indexed_fine = scan_view.render_scan(xyz, rgb, camera, pose, 0.02)
     assert 0 < len(seen) < 0.7 * len(blocks.starts) and len(whole_pass[3]) > 20_000
     assert set(zip(*(a.tolist() for a in whole_pass))) == set(zip(*(a.tolist() for a in indexed_pass)))
     assert all(np.array_equal(getattr(whole_view, name), getattr(indexed_view, name))
+               and np.array_equal(getattr(whole_fine, name), getattr(indexed_fine, name))
                for name in ("image", "depth_m", "winner"))
 
 

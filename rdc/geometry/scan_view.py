@@ -56,11 +56,12 @@ def _splat(columns, rows, depth, index, radius, width, height, zbuffer, winner):
 
 
 @numba.njit(cache=True)
-def _centre_wins(columns, rows, depth, u_px, v_px, radius, relative_tolerance, zbuffer, winner):
+def _centre_wins(columns, rows, depth, u_px, v_px, index, radius, relative_tolerance, zbuffer, winner):
     """After _splat: each pixel shown by the point nearest its centre of those on its visible surface
     (within `relative_tolerance` behind its nearest point), not by the nearest in depth: of the many
     points in a pixel of a receding surface, the nearest lies at the pixel's near edge, and the
-    texture would move by up to half a pixel (the squares' half-size more)."""
+    texture would move by up to half a pixel (the squares' half-size more). Of two as near, the lower
+    index wins, as in _splat (whatever the order the points come in)."""
     height, width = zbuffer.shape
     nearest = zbuffer.copy()
     best = np.full((height, width), np.inf)
@@ -71,7 +72,7 @@ def _centre_wins(columns, rows, depth, u_px, v_px, radius, relative_tolerance, z
                 if z > nearest[r, c] * (1.0 + relative_tolerance):
                     continue
                 d2 = (c + 0.5 - u_px[i]) ** 2 + (r + 0.5 - v_px[i]) ** 2
-                if d2 < best[r, c]:
+                if d2 < best[r, c] or (d2 == best[r, c] and index[i] < index[winner[r, c]]):
                     best[r, c] = d2
                     zbuffer[r, c] = z
                     winner[r, c] = i
@@ -206,7 +207,7 @@ def _zbuffer(xyz: np.ndarray, camera: CameraModel, cam_from_world: np.ndarray, s
             # (TUM's fused Kinect frames: 9 of 9 photos posed from the scanner's views, 0 of 9 with the
             # centre's rule); the depth a surface spans over a pixel, seen 70 deg off its normal
             u_px, v_px = subpixel
-            _centre_wins(columns, rows, depth, u_px, v_px, radius, 3.0 / focal, zbuffer, winner)
+            _centre_wins(columns, rows, depth, u_px, v_px, index, radius, 3.0 / focal, zbuffer, winner)
         window = leak_window_factor * (radius + 1) + 3
         nearest = cv2.erode(zbuffer, np.ones((window, window), np.uint8))
         with np.errstate(invalid="ignore"):
