@@ -103,11 +103,13 @@ def test_tracks_join_the_verified_matches_across_image_pairs(tmp_path):
     database.close()
     names = [f"pictures/g/{k}.jpg" for k in range(3)]
     before = path.read_bytes()
-    tracks = ja.tracks_from_database(path, names)
+    with ja.read_only(path) as database:
+        tracks = ja.tracks_from_database(database, names)
+        sizes = ja.database_sizes(database, names)
     assert len(tracks) == 1  # 5 (image 1) - 5 - 6 and 5 - 7 (image 3): image 3 twice, dropped
     assert [(n, tuple(xy)) for n, xy in tracks[0]] == [(names[0], (0.0, 10.0)), (names[1], (20.0, 30.0)),
                                                          (names[2], (40.0, 50.0))]
-    assert ja.database_sizes(path, names) == {n: (640, 480) for n in names}
+    assert sizes == {n: (640, 480) for n in names}
     assert path.read_bytes() == before  # the sfm step's output: COLMAP's open writes its schema to a copy
 
 

@@ -252,10 +252,11 @@ def adjust_jointly(images: list[ImagePose], database_path, threshold_px: float,
     names = sorted(posed)
     cameras = {n: posed[n].evidence.camera for n in names}
     poses = {n: np.asarray(posed[n].cam_from_lidar, float) for n in names}
-    sizes = joint_adjustment.database_sizes(database_path, names)
+    with joint_adjustment.read_only(database_path) as database:  # one copy for both reads
+        sizes = joint_adjustment.database_sizes(database, names)
+        database_tracks = joint_adjustment.tracks_from_database(database, names)
     scale = {n: np.array([cameras[n].width / sizes[n][0], cameras[n].height / sizes[n][1]]) for n in sizes}
-    tracks = [[(n, xy * scale[n]) for n, xy in track]
-              for track in joint_adjustment.tracks_from_database(database_path, names)]
+    tracks = [[(n, xy * scale[n]) for n, xy in track] for track in database_tracks]
     points, tracks = joint_adjustment.triangulate(tracks, cameras, poses)
     evidence = {n: posed[n].evidence for n in names}
     free_cameras = {cameras[n] for n in names if n in free}

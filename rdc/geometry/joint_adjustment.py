@@ -55,33 +55,32 @@ def read_only(database_path):
             database.close()
 
 
-def tracks_from_database(database_path, names: list[str]) -> list[list[tuple[str, np.ndarray]]]:
-    """The tracks between `names` that the SfM's database holds: verified matches joined across image
-    pairs ([(name, xy at the database camera's size)] per track); a track that meets one image twice
-    is dropped (a chain of wrong matches)."""
-    with read_only(database_path) as database:
-        images = {image.image_id: image for image in database.read_all_images() if image.name in set(names)}
-        keypoints = {i: np.asarray(database.read_keypoints(i))[:, :2] for i in images}
-        pair_ids, geometries = database.read_two_view_geometries()
-        parent: dict[tuple[int, int], tuple[int, int]] = {}
+def tracks_from_database(database, names: list[str]) -> list[list[tuple[str, np.ndarray]]]:
+    """The tracks between `names` that the SfM's database (open: read_only) holds: verified matches
+    joined across image pairs ([(name, xy at the database camera's size)] per track); a track that
+    meets one image twice is dropped (a chain of wrong matches)."""
+    images = {image.image_id: image for image in database.read_all_images() if image.name in set(names)}
+    keypoints = {i: np.asarray(database.read_keypoints(i))[:, :2] for i in images}
+    pair_ids, geometries = database.read_two_view_geometries()
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
 
-        def root(node):
-            while parent.setdefault(node, node) != node:
-                parent[node] = parent[parent[node]]
-                node = parent[node]
-            return node
+    def root(node):
+        while parent.setdefault(node, node) != node:
+            parent[node] = parent[parent[node]]
+            node = parent[node]
+        return node
 
-        for pair_id, geometry in sorted(zip(pair_ids, geometries), key=lambda pg: pg[0]):
-            first, second = pycolmap.pair_id_to_image_pair(pair_id)
-            if first not in images or second not in images:
-                continue
-            for a, b in np.asarray(geometry.inlier_matches).reshape(-1, 2):
-                ra, rb = root((first, int(a))), root((second, int(b)))
-                if ra != rb:
-                    parent[max(ra, rb)] = min(ra, rb)
-        members: dict[tuple[int, int], list[tuple[int, int]]] = {}
-        for node in sorted(parent):
-            members.setdefault(root(node), []).append(node)
+    for pair_id, geometry in sorted(zip(pair_ids, geometries), key=lambda pg: pg[0]):
+        first, second = pycolmap.pair_id_to_image_pair(pair_id)
+        if first not in images or second not in images:
+            continue
+        for a, b in np.asarray(geometry.inlier_matches).reshape(-1, 2):
+            ra, rb = root((first, int(a))), root((second, int(b)))
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    members: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for node in sorted(parent):
+        members.setdefault(root(node), []).append(node)
     tracks = []
     for nodes in members.values():
         seen = [image_id for image_id, _ in nodes]
@@ -90,15 +89,15 @@ def tracks_from_database(database_path, names: list[str]) -> list[list[tuple[str
     return tracks
 
 
-def database_sizes(database_path, names: list[str]) -> dict[str, tuple[int, int]]:
-    """{name: (width, height)} of each image's camera in the SfM's database (its keypoints' frame)."""
-    with read_only(database_path) as database:
-        sizes = {}
-        for image in database.read_all_images():
-            if image.name in set(names):
-                camera = database.read_camera(image.camera_id)
-                sizes[image.name] = (camera.width, camera.height)
-        return sizes
+def database_sizes(database, names: list[str]) -> dict[str, tuple[int, int]]:
+    """{name: (width, height)} of each image's camera in the SfM's database (open: read_only; its
+    keypoints' frame)."""
+    sizes = {}
+    for image in database.read_all_images():
+        if image.name in set(names):
+            camera = database.read_camera(image.camera_id)
+            sizes[image.name] = (camera.width, camera.height)
+    return sizes
 
 
 def triangulate(tracks: list, cameras: dict, poses: dict) -> tuple[np.ndarray, list]:
