@@ -99,8 +99,12 @@ def _cmd_run(args) -> int:
     from rdc.preflight import preflight
 
     config = args.loaded_config
-    estimate = {} if args.no_check else preflight(config, quiet=True).estimate
     pipeline = Pipeline(config)
+    if args.no_check:
+        estimate = {}
+    else:  # only the disk of the steps this run will run must fit
+        steps = pipeline.to_run(only=args.only, start=args.start, until=args.until, force=args.force)
+        estimate = preflight(config, quiet=True, steps=steps).estimate
     if config["executor"]["kind"] == "dask":
         pipeline.executor  # a scheduler that does not answer is an error now, not after the first steps
     try:

@@ -161,6 +161,12 @@ class Pipeline:
             raise UserError(f"--from {start} comes after --until {until}")
         return self.steps[first:last + 1]
 
+    def to_run(self, only: str | None = None, start: str | None = None, until: str | None = None,
+               force: bool = False) -> list[str]:
+        """The steps `run` with these arguments would run (the selected ones not done), in order."""
+        states = {s.step.name: s.state for s in self.states()}
+        return [s.name for s in self.select(only, start, until) if _runs(states[s.name], force, only)]
+
     def run(self, only: str | None = None, start: str | None = None, until: str | None = None,
             force: bool = False, estimate: dict | None = None) -> list[str]:
         """Run the selected steps that are stale or pending (all with `force`, `only` always); `estimate`:
@@ -178,7 +184,7 @@ class Pipeline:
         for k, step in enumerate(selected, 1):
             label = f"[{k}/{len(selected)}] {step.name}"
             state = self.state(step.name)
-            if state.state == "done" and not force and not only:
+            if not _runs(state.state, force, only):
                 log.info(f"{label}: done, skipped")
                 clock.skip(step.name)
                 self.outcomes.append((step.name, "skipped (done)", ""))
@@ -249,6 +255,10 @@ class Pipeline:
         if ctx.report:
             log.debug(f"{step.name}: {human(ctx.report)}")
         return manifest
+
+
+def _runs(state: str, force: bool, only: str | None) -> bool:
+    return state != "done" or force or bool(only)
 
 
 def _why(state: StepState) -> str:

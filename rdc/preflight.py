@@ -285,13 +285,19 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     export_factor = 2 if config.get("export", {}).get("undistort") else 1
     strides = set(config.get("render_flow", {}).get("strides", [1]) or [])
     flow_files = set(config.get("export", {}).get("flow_files", ["png", "npy"]) or [])
-    flow_per_px = COST["flow_workspace_bytes_per_px"] + sum(COST[f"flow_{f}_bytes_per_px"] for f in flow_files)
+    flow_export_per_px = sum(COST[f"flow_{f}_bytes_per_px"] for f in flow_files)
     video_px = sum(v["frames"] * v["width"] * v["height"] for v in videos if v.get("ground_truth", True))
     formats_per_px = sum(FORMAT_BYTES_PER_PX.get(name, 0.0) for name in config.get("export", {}).get("formats") or [])
-    disk = (frame_px * (COST["jpeg_bytes_per_px"] + COST["depth_bytes_per_px"] + export_factor * COST["export_bytes_per_px"]
-                        + formats_per_px)
-            + video_px * len(strides) * flow_per_px
-            + cloud_points * COST["cloud_bytes_per_point"])
+    photo_px = sum(n * px for n, px, _ in photos_px)
+    steps_disk_gb = {name: data / GB for name, data in {
+        "prepare_lidar": cloud_points * COST["cloud_bytes_per_point"],
+        "prepare_pictures": photo_px * COST["jpeg_bytes_per_px"],
+        "prepare_videos": (frame_px - photo_px) * COST["jpeg_bytes_per_px"],
+        "render_depth": frame_px * COST["depth_bytes_per_px"],
+        "render_flow": video_px * len(strides) * COST["flow_workspace_bytes_per_px"],
+        "export": frame_px * (export_factor * COST["export_bytes_per_px"] + formats_per_px)
+                  + video_px * len(strides) * flow_export_per_px}.items()}
+    disk = sum(steps_disk_gb.values()) * GB
     steps_gb = {name: (COST["process_bytes"] + data) / GB for name, data in {
         "prepare_lidar": cloud_points * COST["memory_bytes_per_cloud_point"],
         "register_lidar": cloud_points * COST["register_bytes_per_point"] + COST["register_photos_bytes"],
@@ -316,7 +322,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     seconds = sum(steps_s.values())
     total_memory, available_memory = memory_bytes()
     return {"disk_gb": disk / GB, "memory_gb": max(memory, 1e9) / GB, "time_s": seconds, "steps_s": steps_s,
-            "steps_gb": steps_gb,
+            "steps_gb": steps_gb, "steps_disk_gb": steps_disk_gb,
             "cores": cores,
             "free_gb": free_disk_bytes(Path(config["workspace"])) / GB, "memory_total_gb": total_memory / GB,
             "memory_available_gb": available_memory / GB, "mesh_points": mesh_points, "cloud_points": cloud_points}
@@ -373,10 +379,11 @@ def _config_problems(config: dict, report: Report) -> None:
         (report.errors if problem.severity == ERROR else report.warnings).append(str(problem))
 
 
-def preflight(config: dict, quiet: bool = False) -> Report:
+def preflight(config: dict, quiet: bool = False, steps: list[str] | None = None) -> Report:
     """The report of `rdc check`; `quiet` (rdc run): logs the summary line and the warnings, and raises
     a UserError when the estimated disk need exceeds the free space (its only error; the steps say the
-    rest in their own words)."""
+    rest in their own words). `steps`: the steps the run will run, whose disk alone must fit (a run
+    `--until render_depth` does not need the export's); None: the whole run."""
     source = Path(config["input"])
     report = Report()
     lidar = config.get("lidar", "auto") != "none"
@@ -403,7 +410,7 @@ def preflight(config: dict, quiet: bool = False) -> Report:
     # what a stopped run has already written is there: walked (every file of a large workspace) only
     # where the whole run's estimate does not fit
     e["written_gb"] = (written_bytes([Path(config[k]) for k in ("workspace", "output") if config.get(k)]) / GB
-                       if e["disk_gb"] > e["free_gb"] else 0.0)
+                       if steps is None and e["disk_gb"] > e["free_gb"] else 0.0)
     e["inputs"] = (f"{len(clouds)} cloud(s) ({human(e['cloud_points'])} points), "
                    f"{sum(g['photos'] for g in groups)} photos, {len(videos)} video(s) "
                    f"({human(sum(v['frames'] for v in videos))} frames)")
@@ -414,10 +421,18 @@ def preflight(config: dict, quiet: bool = False) -> Report:
         f"memory: {e['memory_gb']:.1f} GB at the peak ({max(e['steps_gb'], key=e['steps_gb'].get)}; the occlusion "
         f"mesh of ~{human(e['mesh_points'])} points; {e['memory_available_gb']:.0f} GB available)",
         f"time: about {duration(e['time_s'])} for a full run"]))
-    if e["disk_gb"] - e["written_gb"] > e["free_gb"]:
+    if steps is None and e["disk_gb"] - e["written_gb"] > e["free_gb"]:
         report.errors.append(f"the run needs about {e['disk_gb'] - e['written_gb']:.0f} GB more and "
                              f"{config['workspace']} has {e['free_gb']:.0f} GB free: free space, or set "
                              "export.output_width")
+    elif steps is not None:
+        needed_gb = steps_disk_need_gb(e, steps, Path(config["workspace"]))
+        if needed_gb > e["free_gb"]:
+            largest = sorted(((e["steps_disk_gb"].get(name, 0.0), name) for name in steps), reverse=True)[:3]
+            parts = ", ".join(f"{name} {gb:.1f}" for gb, name in largest if gb >= 0.05)
+            report.errors.append(f"the steps to run need about {needed_gb:.1f} GB ({parts}) and "
+                                 f"{config['workspace']} has {e['free_gb']:.1f} GB free: free space, run fewer "
+                                 "steps (--until), or set export.output_width")
     if e["memory_total_gb"] and e["memory_gb"] > e["memory_available_gb"]:
         step = max(e["steps_gb"], key=e["steps_gb"].get)
         remedy = ("lower occlusion_mesh.memory_gb (smaller tiles) or raise occlusion_mesh.mesh_resolution_m"
@@ -431,6 +446,18 @@ def preflight(config: dict, quiet: bool = False) -> Report:
         if report.errors:
             raise UserError(report.errors[0])
     return report
+
+
+def steps_disk_need_gb(estimate: dict, steps: list[str], workspace: Path) -> float:
+    """The disk `steps` still need: their estimates, less what a stopped run of each left to resume.
+    A step that reruns writes its new output beside the old one, so nothing else is subtracted."""
+    from rdc.workspace import Workspace
+
+    need = sum(estimate["steps_disk_gb"].get(name, 0.0) for name in steps)
+    if need <= estimate["free_gb"]:
+        return need
+    resumed = written_bytes([Workspace(workspace).resume_path(name) for name in steps]) / GB
+    return max(need - resumed, 0.0)
 
 
 def _cloud_paths(folder: Path) -> list[Path]:

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from one_line import assert_one_line_error
+from rdc.errors import UserError
 
 HEAVY = ("pycolmap", "open3d", "cv2", "scipy", "matplotlib", "pandas", "numba", "sklearn", "laspy")
 
@@ -149,6 +150,42 @@ def test_check_names_the_step_whose_memory_the_machine_lacks(tmp_path):
     if memory_bytes()[1] < 30e9:
         warning = next(line for line in result.stdout.splitlines() if "may need" in line)
         assert warning.startswith("warning: register_lidar may need") and "prepare_lidar.voxel_size_m" in warning
+
+
+def test_run_needs_the_disk_of_the_steps_it_runs(tmp_path, monkeypatch):
+    """`rdc run --until sfm` on a disk that cannot hold the whole run (its depth maps and export) but
+    holds the scan's and the photos' copies is not refused; the whole run is, naming its largest steps;
+    a render_depth stopped part way needs only what its resume folder lacks."""
+    from PIL import Image
+
+    from rdc import preflight
+    from rdc.config import load_config
+    from rdc.pipeline import Pipeline
+
+    header_only_scan(tmp_path / "input", 100_000)
+    (tmp_path / "input" / "Pictures" / "site").mkdir(parents=True)
+    for k in range(6):
+        Image.new("RGB", (2000, 1500), (90, 120, 150)).save(tmp_path / "input" / "Pictures" / "site" / f"{k}.jpg")
+    config_path = tmp_path / "scene.yaml"
+    config_path.write_text("input: input\nworkspace: workspace\noutput: output\n")
+    config = load_config(config_path)
+    per_step = preflight.preflight(config).estimate["steps_disk_gb"]
+    assert per_step["render_depth"] > 0.1 and per_step["export"] > 0.07  # 7.7 and 4.4 bytes a pixel
+    before_sfm = per_step["prepare_lidar"] + per_step["prepare_pictures"]
+    monkeypatch.setattr(preflight, "free_disk_bytes", lambda folder: (before_sfm + 0.01) * 1e9)
+    pipeline = Pipeline(config)
+    until_sfm = pipeline.to_run(until="sfm")
+    assert until_sfm[0] == "prepare_lidar" and until_sfm[-1] == "sfm"
+    assert preflight.preflight(config, quiet=True, steps=until_sfm).errors == []
+    with pytest.raises(UserError) as refused:
+        preflight.preflight(config, quiet=True, steps=pipeline.to_run())
+    message = str(refused.value)
+    assert "\n" not in message and "(render_depth 0.1, export 0.1)" in message and "workspace has 0.0 GB free" in message
+    assert preflight.preflight(config).errors  # rdc check: the whole run
+    resume = tmp_path / "workspace" / ".resume" / "render_depth"
+    resume.mkdir(parents=True)
+    (resume / "frames.npz").write_bytes(b"\1" * int((per_step["render_depth"] - before_sfm) * 1e9 + 20e6))
+    assert preflight.preflight(config, quiet=True, steps=["render_depth"]).errors == []
 
 
 def test_check_counts_what_a_resumed_run_has_written(tmp_path, monkeypatch):
