@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pycolmap
@@ -32,6 +32,15 @@ class CameraModel:
     def from_dict(cls, data: dict) -> "CameraModel":
         return cls(str(data["model"]), int(data["width"]), int(data["height"]),
                    tuple(float(p) for p in data["params"]))
+
+    def rescaled(self, width: int, height: int) -> "CameraModel":
+        """The same camera for the image resized to width x height (COLMAP's rescale: the focal
+        lengths and principal point scaled, the distortion kept)."""
+        if (width, height) == (self.width, self.height):
+            return self
+        camera = self.to_pycolmap()
+        camera.rescale(int(width), int(height))
+        return replace(self, width=int(width), height=int(height), params=tuple(float(p) for p in camera.params))
 
     def calibration_matrix(self) -> np.ndarray:
         return np.asarray(self.to_pycolmap().calibration_matrix())

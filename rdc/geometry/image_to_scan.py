@@ -70,10 +70,7 @@ def scaled_camera(camera: CameraModel, max_size: int = MAX_MATCH_SIZE) -> tuple[
     factor = min(1.0, max_size / max(camera.width, camera.height))
     if factor == 1.0:
         return camera, 1.0
-    colmap_camera = camera.to_pycolmap()
-    width, height = int(round(camera.width * factor)), int(round(camera.height * factor))
-    colmap_camera.rescale(width, height)
-    return CameraModel.from_pycolmap(colmap_camera), factor
+    return camera.rescaled(int(round(camera.width * factor)), int(round(camera.height * factor))), factor
 
 
 def load_photo(path, name: str, camera: CameraModel, cam_from_model: np.ndarray) -> Photo:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -14,10 +13,7 @@ ORANGE_RGB = (255, 140, 0)
 
 
 def resized_camera(camera: CameraModel, width: int) -> CameraModel:
-    height = int(round(camera.height * width / camera.width))
-    colmap_camera = camera.to_pycolmap()
-    colmap_camera.rescale(width, height)
-    return replace(camera, width=width, height=height, params=tuple(float(p) for p in colmap_camera.params))
+    return camera.rescaled(width, int(round(camera.height * width / camera.width)))
 
 
 def min_pool_depth(depth_m: np.ndarray, width: int, height: int, invalid: float = np.inf) -> np.ndarray:

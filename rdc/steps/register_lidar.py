@@ -260,13 +260,6 @@ def full_size_cameras(reconstruction: pycolmap.Reconstruction) -> dict:
             for i in reconstruction.reg_image_ids()}
 
 
-def at_size(camera: CameraModel, like: CameraModel) -> CameraModel:
-    """`camera` (at the matching size) at the size of `like`."""
-    colmap_camera = camera.to_pycolmap()
-    colmap_camera.rescale(like.width, like.height)
-    return CameraModel.from_pycolmap(colmap_camera)
-
-
 def adjust_jointly(ctx: Context, images: list, options: dict, free: frozenset = frozenset(),
                    full_size: dict | None = None, placed_by_icp: bool = False) -> dict:
     """The confirmed images adjusted together (image_poses.adjust_jointly) with the SfM's feature
@@ -289,7 +282,8 @@ def adjust_jointly(ctx: Context, images: list, options: dict, free: frozenset = 
                                             only_free=placed_by_icp)
     by_name = {p.name: p for p in images}
     for name, camera in adjustment.pop("cameras", {}).items():
-        by_name[name].refined_camera = at_size(camera, (full_size or {}).get(name, camera)).to_dict()
+        full = (full_size or {}).get(name, camera)
+        by_name[name].refined_camera = camera.rescaled(full.width, full.height).to_dict()
     if adjustment.get("intrinsics_refined"):
         log.info(f"intrinsics refined against the scan: {', '.join(adjustment['intrinsics_refined'])}")
     for camera, why in adjustment.get("intrinsics_kept", {}).items():
