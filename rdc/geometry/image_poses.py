@@ -26,6 +26,9 @@ from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_an
 from rdc.geometry.scan_view import ScanView
 
 HELD_OUT_EVERY = 5  # one correspondence in five is never fitted
+# The first window again this wide where it finds no pose: a start 5 cm and 1 deg off moves an ICL
+# frame's features 10-20 px (at 16 px, 3 of 10 such starts found no pose; at 32, none of 10)
+WIDE_WINDOW_PX = 32.0
 
 
 @dataclass
@@ -127,19 +130,33 @@ def lift_window_px(view: ScanView, camera, spacing_m: float) -> int:
     return int(np.clip(np.ceil(0.5 * focal * spacing_m / depth), 1, 4)) + 1
 
 
+def _fit_in_window(photo: its.Photo, scan: tuple, rendered: tuple, window_px: float, options: dict):
+    """(points2D, points3D, the fitted four fifths' mask, pose or None, its inliers among them)."""
+    points2D, points3D = correspondences(photo, scan, rendered, window_px)
+    fit = np.arange(len(points2D)) % HELD_OUT_EVERY != 0
+    fitted, inliers = its.pose_from_correspondences(points2D[fit], points3D[fit], photo.camera,
+                                                    options["pnp_max_error_px"], options["min_inliers"])
+    return points2D, points3D, fit, fitted, inliers
+
+
 def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
                windows: tuple[float, ...] = (16.0, 8.0), start_is_fitted: bool = False) -> ImagePose:
     """One image against the scan, from `start` (its cam_from_lidar through the similarity, or a
     rough pose against the scan itself where `start_is_fitted`: the fitted pose is then taken)."""
-    pose, fit_inliers, points2D, points3D = np.asarray(start, float)[:3], 0, np.zeros((0, 2)), np.zeros((0, 3))
+    start = np.asarray(start, float)[:3]
+    pose, fit_inliers, points2D, points3D = start, 0, np.zeros((0, 2)), np.zeros((0, 3))
     rendered, rendered_at = None, None
-    for window in windows:
+    queue, widened = list(windows), False
+    while queue:
+        window = queue.pop(0)
         if rendered is None or its.image_shift_px(photo.camera, rendered_at, pose, inlier3D) > its.REUSE_RENDER_PX:
             rendered, rendered_at = its.render_and_sift(photo.camera, *scan, pose), pose
-        points2D, points3D = correspondences(photo, scan, rendered, window)
-        fit = np.arange(len(points2D)) % HELD_OUT_EVERY != 0
-        fitted, inliers = its.pose_from_correspondences(points2D[fit], points3D[fit], photo.camera,
-                                                        options["pnp_max_error_px"], options["min_inliers"])
+        points2D, points3D, fit, fitted, inliers = _fit_in_window(photo, scan, rendered, window, options)
+        if fitted is None and not widened and window < WIDE_WINDOW_PX:
+            widened = True
+            points2D, points3D, fit, fitted, inliers = _fit_in_window(photo, scan, rendered, WIDE_WINDOW_PX, options)
+            queue.insert(0, window)  # then this window again, from the wide window's pose
+            window = WIDE_WINDOW_PX
         if fitted is None:
             return not_posed(photo.name, f"{fit.sum()} correspondences with the scan rendered at its pose "
                              f"({window:g} px window), no pose with {options['min_inliers']} inliers",
@@ -152,16 +169,16 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
                          len(points2D), status="no evidence")
     threshold = options["pnp_max_error_px"]
     fitted_errors = its.reprojection_px(photo.camera, pose, points2D[held], points3D[held])
-    start_errors = its.reprojection_px(photo.camera, np.asarray(start, float), points2D[held], points3D[held])
+    start_errors = its.reprojection_px(photo.camera, start, points2D[held], points3D[held])
     fit_share = fit_inliers / max(int((~held).sum()), 1)
-    significance = move_significance(photo.camera, pose, np.asarray(start, float)[:3], inlier2D, inlier3D)
+    significance = move_significance(photo.camera, pose, start, inlier2D, inlier3D)
     from_scan = start_is_fitted or (clearly_better(fitted_errors, start_errors, threshold)
                                     and significance > SIGNIFICANT_MOVE)
     if not from_scan:
-        pose, fitted_errors = np.asarray(start, float)[:3], start_errors  # the similarity's pose is as good
+        pose, fitted_errors = start, start_errors  # the similarity's pose is as good
     agree = fitted_errors <= threshold
     moved_m = float(np.linalg.norm(camera_center(pose) - camera_center(start)))
-    moved_deg = rotation_angle_deg(pose[:, :3], np.asarray(start)[:3, :3])
+    moved_deg = rotation_angle_deg(pose[:, :3], start[:, :3])
     reason = ""
     if agree.sum() < options["min_held_out"]:
         reason = f"{agree.sum()} of {held.sum()} held-out correspondences within {threshold:g} px of its pose"
