@@ -46,6 +46,8 @@ COST = {
                                         # then every image of the model posed on its own: the small scene's 57 s)
     "register_s_per_image_point": 1.7e-8,  # ... and its renders' pass over the scan's blocks in view (the large
                                            # preset's 400 images posed in 6.5 min at 20M points)
+    "register_s_per_adjusted_image": 0.82,  # ... the joint adjustment of the posed images, intrinsics free (the
+                                            # large preset's 400 images of 640x480, 208k tracks: 326 s, one thread)
     "register_s_per_check_point": 9.8e-8,  # ... a checked photo's renders of the scan, one per similarity judged
                                            # (the large preset: 30 photos checked in 78 s at 20M points)
     "render_s_per_frame_mpx": 0.30,     # occlusion + ground-truth depth of a frame
@@ -281,6 +283,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     verified = min(config.get("register_lidar", {}).get("verify_photos") or 30, sampled)
     sfm_images = sum(n for n, _ in sift)
     posed = sfm_images if config.get("register_lidar", {}).get("image_poses", True) else 0
+    adjusted = posed if config.get("register_lidar", {}).get("joint_adjustment", True) else 0
     render_mpx = max((_capped_mpx(px, a, 1024) for _, px, a in photos_px + videos_px), default=0.0)
     export_factor = 2 if config.get("export", {}).get("undistort") else 1
     strides = set(config.get("render_flow", {}).get("strides", [1]) or [])
@@ -312,6 +315,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
         "localize_videos": sum(n * _capped_mpx(px, a, sift_side) for n, px, a in videos_px) * COST["localize_s_per_frame_mpx"],
         "register_lidar": (verified + posed) * render_mpx * COST["register_s_per_image_mpx"]
                           + posed * cloud_points * COST["register_s_per_image_point"]
+                          + adjusted * COST["register_s_per_adjusted_image"]
                           + verified * cloud_points * COST["register_s_per_check_point"]
                           + cloud_points * COST["register_s_per_point"],
         "occlusion_mesh": mesh_points * COST["mesh_s_per_point"],
