@@ -158,26 +158,47 @@ def test_an_optional_read_makes_a_dependency_only_when_its_option_is_on(root):
         assert _states(pipeline)["summary"][0] == expected, _states(pipeline)["summary"]
 
 
+def _resident_gb() -> float:
+    """This process and its children, as the step's peak counts them (measured here, not by rdc)."""
+    import psutil
+
+    me = psutil.Process()
+    total = me.memory_info().rss
+    for child in me.children(recursive=True):
+        try:
+            total += child.memory_info().rss
+        except psutil.Error:
+            pass
+    return total / 1e9
+
+
 def _hungry(ctx):
     import time
 
     import numpy as np
 
+    ctx.output("hungry.txt").write_text(f"{_resident_gb()}")  # before the 400 MB
     block = np.ones(400_000_000 // 8)  # 400 MB, touched
     time.sleep(1.2)
     del block
-    ctx.output("hungry.txt").write_text("fed")
+
+
+def _light(ctx):
+    ctx.output("light.txt").write_text(f"{_resident_gb()}")
 
 
 def test_each_step_records_its_own_peak_memory(root):
     """The manifest's peak_rss_gb is the step's own (sampled while it runs), not the process's
-    maximum so far: a step holding 400 MB for 1.2 s shows it, the tiny step after it does not."""
+    maximum so far: a step holding 400 MB for 1.2 s shows it above what the process held when it
+    began, the tiny step after it no more than what the process holds when it begins (in a long
+    test session the 400 MB freed may still be resident then, and then they are that step's too)."""
     from rdc.step import Step
 
     steps = [Step("hungry", "holds 400 MB", _hungry, writes=("hungry.txt",)),
-             Step("light", "reads a file", lambda ctx: ctx.output("light.txt").write_text(
-                 ctx.read("hungry.txt").read_text()), reads=("hungry.txt",), writes=("light.txt",))]
+             Step("light", "reads a file", _light, reads=("hungry.txt",), writes=("light.txt",))]
     Pipeline(toy_config(root), steps).run()
     hungry, light = (json.loads((root / "ws" / ".rdc" / f"{name}.json").read_text())["peak_rss_gb"]
                      for name in ("hungry", "light"))
-    assert hungry - light > 0.35, (hungry, light)
+    hungry_start, light_start = (float((root / "ws" / f"{name}.txt").read_text()) for name in ("hungry", "light"))
+    assert hungry - hungry_start > 0.35, (hungry_start, hungry, light_start, light)
+    assert light - light_start < 0.1, (hungry_start, hungry, light_start, light)
