@@ -34,7 +34,9 @@ COST = {
     "jpeg_bytes_per_px": 0.27,          # an extracted frame at jpeg_quality 95 (workspace/videos)
     "depth_bytes_per_px": 7.7,          # render_depth: ground truth + occlusion depth, float32 each
     "export_bytes_per_px": 4.4,         # export: the image again + float32 depth (+ the video)
-    "flow_workspace_bytes_per_px": 0.3,  # a video frame's flow per stride: render_flow's sparse npz
+    "flow_workspace_bytes_per_px": 2.5,  # a video frame's flow per stride, render_flow's npz: its mask (1/8 byte) and
+                                         # 8 bytes a pixel with flow, on 30 % of the pixels (the small scene's 5 %, the
+                                         # large preset's flights 27 and 53 %: as dense as its ground truth)
     "flow_npy_bytes_per_px": 8.0,       # the export's .npy (float32 u, v)
     "flow_png_bytes_per_px": 0.4,       # the export's KITTI flow PNG, mostly empty
     "cloud_bytes_per_point": 60.0,      # prepare_lidar's float32 copies (+ colours, normals)

@@ -75,7 +75,11 @@ def test_flo_and_sparse_round_trips(tmp_path):
     raw = (tmp_path / "f.flo").read_bytes()
     assert raw[:4] == b"PIEH" and len(raw) == 12 + 7 * 9 * 8  # Middlebury's magic, then width and height
     write_sparse(tmp_path / "f.npz", flow_px)
-    for back in (read_flo(tmp_path / "f.flo"), read_flow(tmp_path / "f.flo"), read_sparse(tmp_path / "f.npz")):
+    rows, cols = np.nonzero(np.isfinite(flow_px).all(axis=2))  # the layout before the mask's, still read
+    np.savez_compressed(tmp_path / "old.npz", rows=rows.astype(np.uint16), cols=cols.astype(np.uint16),
+                        flow_px=flow_px[rows, cols], shape=np.array(flow_px.shape[:2]))
+    for back in (read_flo(tmp_path / "f.flo"), read_flow(tmp_path / "f.flo"), read_sparse(tmp_path / "f.npz"),
+                 read_sparse(tmp_path / "old.npz")):
         assert np.array_equal(np.isnan(back), np.isnan(flow_px))
         assert np.array_equal(back[np.isfinite(back)], flow_px[np.isfinite(flow_px)])
 

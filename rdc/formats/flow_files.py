@@ -83,19 +83,27 @@ def read_flow(path: Path) -> np.ndarray:
 
 
 def write_sparse(path: Path, flow_px: np.ndarray) -> None:
-    """The workspace's layout: rows, cols (uint16) and flow_px (N x 2 float32) of the pixels with
-    flow, and the image's shape (a sparse ground truth has flow on a few % of the pixels)."""
-    rows, cols = np.nonzero(np.isfinite(flow_px).all(axis=2))
+    """The workspace's layout: `mask` (the pixels with flow, np.packbits of the H x W booleans),
+    `flow_px` (N x 2 float32, those pixels' flow in row order) and the image's `shape`, not
+    compressed: deflate took half of render_flow's time for 17 % less (the flow's float32 bits
+    hardly compress; the large preset's grid flight: 1.42 -> 1.71 MB a pair, 4x faster to write)."""
+    seen = np.isfinite(flow_px).all(axis=2)
     partial = path.with_name(f".{path.stem}.partial.npz")
-    np.savez_compressed(partial, rows=rows.astype(np.uint16), cols=cols.astype(np.uint16),
-                        flow_px=flow_px[rows, cols].astype(np.float32), shape=np.array(flow_px.shape[:2]))
+    np.savez(partial, mask=np.packbits(seen), flow_px=flow_px[seen].astype(np.float32),
+             shape=np.array(flow_px.shape[:2]))
     partial.replace(path)
 
 
 def read_sparse(path: Path) -> np.ndarray:
+    """write_sparse's layout, or the earlier one (`rows`, `cols` uint16 of the pixels with flow)."""
     with np.load(path) as data:
-        flow_px = np.full((*data["shape"], 2), np.nan, np.float32)
-        flow_px[data["rows"].astype(int), data["cols"].astype(int)] = data["flow_px"]
+        height, width = (int(n) for n in data["shape"])
+        flow_px = np.full((height, width, 2), np.nan, np.float32)
+        if "mask" in data:
+            seen = np.unpackbits(data["mask"], count=height * width).reshape(height, width).astype(bool)
+            flow_px[seen] = data["flow_px"]
+        else:
+            flow_px[data["rows"].astype(int), data["cols"].astype(int)] = data["flow_px"]
     return flow_px
 
 
