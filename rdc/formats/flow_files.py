@@ -86,7 +86,7 @@ def write_sparse(path: Path, flow_px: np.ndarray) -> None:
     """The workspace's layout: `mask` (the pixels with flow, np.packbits of the H x W booleans),
     `flow_px` (N x 2 float32, those pixels' flow in row order) and the image's `shape`, not
     compressed: deflate took half of render_flow's time for 17 % less (the flow's float32 bits
-    hardly compress; the large preset's grid flight: 1.42 -> 1.71 MB a pair, 4x faster to write)."""
+    hardly compress; the large preset's grid flight: 1.44 -> 1.70 MB a pair, 91 -> 16 ms to write)."""
     seen = np.isfinite(flow_px).all(axis=2)
     partial = path.with_name(f".{path.stem}.partial.npz")
     np.savez(partial, mask=np.packbits(seen), flow_px=flow_px[seen].astype(np.float32),
