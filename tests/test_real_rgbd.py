@@ -177,6 +177,7 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
         reference = _reference_pose(truth, image.name, centroid)
         unmoved = image_poses.pose_image(its.load_photo(ws / image.name, image.name, camera, reference), scan, reference,
                                          options, start_is_fitted=True)  # its fitted pose, even where the reference is as good
+        posed_from_moves = []  # (pose, mm, deg from the reference) of each move
         for k, (turn, shift, frame_of_shift) in enumerate(moves):
             shift = reference[:, :3].T @ shift if frame_of_shift == "camera" else np.asarray(shift)
             moved = cam_from_world_matrix(reference[:, :3].T @ turn, camera_center(reference) + shift)
@@ -192,12 +193,11 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
             # measured 0.3-2.2 mm, 0.01-0.08 deg over 12 random moves of frames 4 and 5 (#25 asks 2 mm and 0.05 deg:
             # frame 4 within it, frame 5 not always); before the wide first window, 3 of those 12 found no pose
             assert back_mm < 3 and back_angle < 0.1
-            assert center_mm < 10 and angle < 0.3  # measured 5.2-7.0 mm, 0.16-0.21 deg (the similarity: 6.9-7.4)
-            if k == 0:
-                first, first_mm, first_angle = posed, center_mm, angle
-        posed, center_mm, angle = first, first_mm, first_angle
-        # then adjusted together with the four others (posed from their registered poses) and the
-        # SfM's feature tracks between them
+            assert center_mm < 10 and angle < 0.3  # measured 4.5-7.5 mm, 0.13-0.22 deg (the similarity: 6.9-7.4)
+            posed_from_moves.append((posed, center_mm, angle))
+        posed, center_mm, angle = posed_from_moves[0]
+        # the first move's pose then adjusted together with the four others (posed from their registered
+        # poses) and the SfM's feature tracks between them
         others = [image_poses.pose_image(its.load_photo(ws / name, name, _camera(model, images, name), np.eye(4)[:3]),
                                          scan, np.asarray(entry["cam_from_lidar"]), options,
                                          start_is_fitted=True)
