@@ -178,6 +178,15 @@ class StagedFolder:
         remove_path(self.previous)
 
 
+def interpolated_frames_digest(workspace_root: Path) -> str:
+    """Content digest of the frames filter_trajectories interpolated (each video's interpolated.txt):
+    what register_lidar poses against the scan, so that smoothing the trajectories again does not
+    redo the registration."""
+    lists = sorted((Path(workspace_root) / "trajectories").glob("*/interpolated.txt"))
+    parts = [f"{p.parent.name}:{digest(p)}" for p in lists]
+    return hashlib.blake2b("\n".join(parts).encode(), digest_size=16).hexdigest()
+
+
 def sampled_videos_digest(workspace_root: Path) -> str:
     """Content digest of the metadata of the videos the frame sampling used (all of them before the
     first sampling): what the SfM depends on, so that adding a video does not redo it."""

@@ -196,3 +196,60 @@ def test_manual_matrix_is_the_start_of_the_refinement_and_a_wrong_one_as_given_s
     assert np.allclose(np.loadtxt(ws / "registration" / "lidar_from_model.txt"), refined.matrix())
     rejected = json.loads((ws / "registration.rejected" / "report.json").read_text())
     assert rejected["verdict"]["photos_confirmed"] < 3 and rejected["verdict"]["median_error_px"] > 5
+
+
+def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth_small_registered, tmp_path):
+    """Three frames of the orbit marked interpolated by filter_trajectories, their poses turned 1 deg
+    and moved 5 cm (an interpolation across a turn, as on the large preset's grid flight): register_lidar
+    poses each against the scan and they take those poses; every other frame keeps its pose."""
+    from scipy.spatial.transform import Rotation
+
+    from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_angle_deg
+    from rdc.io.scan_poses import ScanPoses
+    from truth_poses import true_poses
+
+    scene = _workspace_copy(synth_small_registered, tmp_path)
+    ws = Path(scene["workspace"])
+    trajectory = ws / "trajectories" / "flight_orbit"
+    frames = [f"videos/flight_orbit/frames/{k:06d}.jpg" for k in (20, 21, 22)]
+    before = ScanPoses(ws / "registration").of_model(pycolmap.Reconstruction(str(trajectory / "model")), video=True)
+    model = pycolmap.Reconstruction(str(trajectory / "model"))
+    turn = Rotation.from_rotvec(np.radians(1.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    for image in model.images.values():
+        if image.name in frames:
+            pose = np.asarray(image.cam_from_world().matrix())
+            moved = cam_from_world_matrix(pose[:, :3].T @ turn, camera_center(pose) + np.array([0.03, -0.04, 0.0]))
+            model.frame(image.frame_id).rig_from_world = pycolmap.Rigid3d(moved[:3, :4])
+    for path in (trajectory / "model").iterdir():
+        path.unlink()  # hard links into the session's workspace: replaced, never written through
+    model.write(str(trajectory / "model"))
+    (trajectory / "interpolated.txt").unlink()
+    (trajectory / "interpolated.txt").write_text("".join(f"{Path(n).stem}\n" for n in frames))
+    pipeline = Pipeline(scene)
+    assert pipeline.state("register_lidar").reason == "input trajectories changed"
+    start = ScanPoses(ws / "registration").of_model(model, video=True)
+    pipeline.run(only="register_lidar")
+
+    after = ScanPoses(ws / "registration").of_model(model, video=True)
+    geo = yaml.safe_load((synth_small / "truth" / "geo.yaml").read_text())
+    offset = np.array(geo["origin_m"]) - np.loadtxt(ws / "centroid.txt")
+    truth = {n: cam_from_world_matrix(p[:, :3].T, camera_center(p) + offset)
+             for n, p in true_poses(synth_small, "flight_orbit").items()}
+
+    def off(poses, name):
+        return (np.linalg.norm(camera_center(poses[name]) - camera_center(truth[name])),
+                rotation_angle_deg(poses[name][:, :3], truth[name][:, :3]))
+
+    entries = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
+    report = json.loads((ws / "registration" / "report.json").read_text())
+    assert report["interpolated_frames"]["images"] == 3 and report["images"]["images"] == 60
+    for name in frames:
+        assert entries[name]["interpolated"] and entries[name]["status"] == "confirmed"
+        assert entries[name]["pose_from"] == "scan"
+        (start_m, start_deg), (after_m, after_deg) = off(start, name), off(after, name)
+        # measured: from 62-64 mm, 0.92-0.93 deg to 30-48 mm, 0.24-0.34 deg (as localized: 17-21 mm,
+        # 0.07-0.10 deg: this sparse scan at 640 px poses a drone frame alone to a few tenths of a degree)
+        assert start_deg > 0.9 and after_deg < 0.45 and after_m < start_m - 0.01
+    for name, pose in before.items():
+        if name not in frames:
+            assert np.allclose(after[name], pose, atol=1e-9), name

@@ -25,9 +25,20 @@ IMAGE_POSES = "image_poses.json"
 class ScanPoses:
     def __init__(self, registration_dir: Path):
         registration_dir = Path(registration_dir)
-        self.lidar_from_model = Sim3.from_matrix(np.loadtxt(registration_dir / "lidar_from_model.txt"))
         path = registration_dir / IMAGE_POSES
-        self.images = json.loads(path.read_text())["images"] if path.is_file() else {}
+        self._hold(np.loadtxt(registration_dir / "lidar_from_model.txt"),
+                   json.loads(path.read_text())["images"] if path.is_file() else {})
+
+    @classmethod
+    def of(cls, lidar_from_model: np.ndarray, images: dict) -> "ScanPoses":
+        """The poses register_lidar is about to write (`images`: image_poses.json's entries)."""
+        poses = cls.__new__(cls)
+        poses._hold(lidar_from_model, images)
+        return poses
+
+    def _hold(self, lidar_from_model: np.ndarray, images: dict) -> None:
+        self.lidar_from_model = Sim3.from_matrix(np.asarray(lidar_from_model, float))
+        self.images = images
         self.refined_cameras = {_sequence(name): CameraModel.from_dict(entry["refined_camera"])
                                 for name, entry in sorted(self.images.items()) if entry.get("refined_camera")
                                 and entry["status"] == "confirmed"}
@@ -58,10 +69,18 @@ class ScanPoses:
     def video(self, names: list[str], cam_from_model: list[np.ndarray | None]) -> list[np.ndarray | None]:
         """cam_from_lidar of a video's frames in order (None where the frame has no pose): each moved
         like the confirmed frames before and after it (their centre's shift and their rotation's
-        change, both in the scan's frame, interpolated by frame index; held beyond the ends)."""
+        change, both in the scan's frame, interpolated by frame index; held beyond the ends). A
+        confirmed frame whose pose filter_trajectories interpolated takes its own pose and moves no
+        other: its move is the interpolation's error, which its localized neighbours do not share."""
+        moved = self._moved_like_anchors(names, cam_from_model)
+        return [self.confirmed(name) if pose is not None and self.images.get(name, {}).get("interpolated")
+                and self.confirmed(name) is not None else pose for name, pose in zip(names, moved)]
+
+    def _moved_like_anchors(self, names: list[str], cam_from_model: list) -> list[np.ndarray | None]:
         similarity = [None if pose is None else self.similarity_pose(pose) for pose in cam_from_model]
         anchors = [(k, self.confirmed(name), similarity[k]) for k, name in enumerate(names)
-                   if similarity[k] is not None and self.confirmed(name) is not None]
+                   if similarity[k] is not None and self.confirmed(name) is not None
+                   and not self.images[name].get("interpolated")]
         if not anchors:
             return similarity
         order = np.array([_frame_order(n)[1] if _frame_order(n)[0] == 0 else k for k, n in enumerate(names)], float)
