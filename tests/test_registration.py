@@ -223,8 +223,10 @@ def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth
     for path in (trajectory / "model").iterdir():
         path.unlink()  # hard links into the session's workspace: replaced, never written through
     model.write(str(trajectory / "model"))
-    (trajectory / "interpolated.txt").unlink()
-    (trajectory / "interpolated.txt").write_text("".join(f"{Path(n).stem}\n" for n in frames))
+    sfm_frames = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
+    outlier = min(n for n in sfm_frames if n.startswith("videos/flight_orbit/") and n > frames[-1])
+    (trajectory / "interpolated.txt").unlink()  # and an SfM frame the filter found an outlier: still an SfM image
+    (trajectory / "interpolated.txt").write_text("".join(f"{Path(n).stem}\n" for n in frames + [outlier]))
     pipeline = Pipeline(scene)
     assert pipeline.state("register_lidar").reason == "input trajectories changed"
     start = ScanPoses(ws / "registration").of_model(model, video=True)
@@ -243,6 +245,7 @@ def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth
     entries = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
     report = json.loads((ws / "registration" / "report.json").read_text())
     assert report["interpolated_frames"]["images"] == 3 and report["images"]["images"] == 60
+    assert entries[outlier] == sfm_frames[outlier]
     for name in frames:
         assert entries[name]["interpolated"] and entries[name]["status"] == "confirmed"
         assert entries[name]["pose_from"] == "scan"

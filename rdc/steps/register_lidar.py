@@ -209,7 +209,8 @@ def pose_interpolated_frames(ctx: Context, scan: tuple, transform: np.ndarray, i
                              options: dict) -> list[image_poses.ImagePose]:
     """The video frames filter_trajectories interpolated (no pose from the localization, or one off
     their neighbours'), each posed against the scan on its own from where its video's confirmed
-    images put it; a confirmed one takes that pose (ScanPoses.video).
+    images put it; a confirmed one takes that pose (ScanPoses.video). An SfM frame that the filter
+    found an outlier has its pose as an SfM image already.
     In the turns of the large preset's grid flight, interpolated poses are 0.8-1.7 deg off the
     truth; posed so, 0.02-0.10 deg."""
     scan_poses = ScanPoses.of(transform, {p.name: p.as_dict() for p in images})
@@ -222,7 +223,8 @@ def pose_interpolated_frames(ctx: Context, scan: tuple, transform: np.ndarray, i
         reconstruction = pycolmap.Reconstruction(str(model_dir))
         starts = scan_poses.of_model(reconstruction, video=True)
         for image in sorted((reconstruction.image(i) for i in reconstruction.reg_image_ids()), key=lambda i: i.name):
-            if Path(image.name).stem in interpolated and image.name in starts:
+            if Path(image.name).stem in interpolated and image.name in starts \
+                    and image.name not in scan_poses.images:
                 camera = scan_poses.camera(image.name, CameraModel.from_pycolmap(image.camera))
                 units.append((ctx.workspace.root / image.name, image.name, camera,
                               np.asarray(image.cam_from_world().matrix()), starts[image.name], options, None))
