@@ -56,7 +56,9 @@ COST = {
     "render_s_per_frame_point": 1.16e-8,  # its first pass, the frames that see each scan point (the large
                                           # preset: 5,060 frames in 19.5 min at 20M points)
     "export_s_per_frame_mpx": 0.32,     # copies, the visualization video
-    "flow_s_per_pair_mpx": 0.09,        # render_flow, per frame pair and megapixel (118 pairs in 3.4 s)
+    "flow_s_per_pair_mpx": 0.18,        # render_flow, per frame pair and megapixel, with flow on 30 % of the pixels
+                                        # as its disk above: it grows with the ground truth's density (the small
+                                        # scene, 5 %: 0.09; the large preset, 27-53 %: 0.21, 4,998 pairs in 324 s)
     "mesh_s_per_point": 1.1e-4,         # occlusion mesh (benchmarks/scale.py, large preset: 6.7M mesh points 760 s)
     # The scan-sized parts, per cloud point (benchmarks/scale.py, large preset, 2 idle cores):
     "prepare_s_per_point": 7.2e-6,      # prepare_lidar: read, clean, write (20M points 144 s)
