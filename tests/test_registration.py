@@ -256,3 +256,7 @@ def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth
     for name, pose in before.items():
         if name not in frames:
             assert np.allclose(after[name], pose, atol=1e-9), name
+    from rdc.io.dataset_yaml import registration_block  # what the export's dataset.yaml says of them
+
+    assert registration_block(report)["interpolated_frames"] == {"posed_against_the_scan": 3, "confirmed": 3,
+                                                                 "take_the_scan_pose": 3}
