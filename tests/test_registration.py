@@ -260,3 +260,15 @@ def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth
 
     assert registration_block(report)["interpolated_frames"] == {"posed_against_the_scan": 3, "confirmed": 3,
                                                                  "take_the_scan_pose": 3}
+
+
+def test_smoothing_the_trajectories_again_leaves_the_registration_done(synth_small_registered, tmp_path):
+    """register_lidar reads of the trajectories only which frames were interpolated: a new filter
+    window that interpolates the same frames does not redo the registration (other frames
+    interpolated do: test_interpolated_video_frames_are_posed_against_the_scan)."""
+    scene = _workspace_copy(synth_small_registered, tmp_path)
+    smoother = dict(scene, filter_trajectories={**scene["filter_trajectories"], "filter_time": 1.5})
+    Pipeline(smoother).run(only="filter_trajectories")
+    pipeline = Pipeline(smoother)
+    assert pipeline.state("filter_trajectories").state == "done"
+    assert pipeline.state("register_lidar").state == "done"
