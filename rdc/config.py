@@ -168,9 +168,11 @@ SCHEMA: dict[str, Any] = {
         "image_poses": _opt(True, bool, "after the similarity, pose every registered image against the scan "
                             "on its own (an image the scan does not confirm gets no ground truth; video "
                             "frames follow the confirmed frames of their video); false: the similarity alone"),
-        "pose_interpolated_frames": _opt(True, bool, "pose against the scan, each on its own, the video frames "
-                                         "filter_trajectories interpolated (no pose from the localization, or "
-                                         "an outlier); a confirmed one anchors its video like an SfM frame"),
+        "pose_weak_frames": _opt(True, bool, "pose against the scan, each on its own, the video frames where the "
+                                 "localization is weakest: those filter_trajectories interpolated (no pose, or an "
+                                 "outlier) and those within weak_frame_margin frames of one"),
+        "weak_frame_margin": _opt(15, int, "frames on either side of an interpolated frame posed with it "
+                                  "(pose_weak_frames)", min=0),
         "image_min_held_out": _opt(5, int, "held-out correspondences (never fitted) an image needs to be "
                                    "confirmed against the scan", min=1),
         "image_workers": _opt(1, int, "images posed against the scan in parallel processes (0: one per core; "

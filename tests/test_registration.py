@@ -201,7 +201,8 @@ def test_manual_matrix_is_the_start_of_the_refinement_and_a_wrong_one_as_given_s
 def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth_small_registered, tmp_path):
     """Three frames of the orbit marked interpolated by filter_trajectories, their poses turned 1 deg
     and moved 5 cm (an interpolation across a turn, as on the large preset's grid flight): register_lidar
-    poses each against the scan and they take those poses; every other frame keeps its pose."""
+    poses each against the scan and they take those poses; the localized frames near them are posed
+    too and keep theirs, as every other frame does."""
     from scipy.spatial.transform import Rotation
 
     from rdc.geometry.poses import cam_from_world_matrix, camera_center, rotation_angle_deg
@@ -209,6 +210,7 @@ def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth
     from truth_poses import true_poses
 
     scene = _workspace_copy(synth_small_registered, tmp_path)
+    scene["register_lidar"] = {**scene["register_lidar"], "weak_frame_margin": 3}
     ws = Path(scene["workspace"])
     trajectory = ws / "trajectories" / "flight_orbit"
     frames = [f"videos/flight_orbit/frames/{k:06d}.jpg" for k in (20, 21, 22)]
@@ -228,7 +230,7 @@ def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth
     (trajectory / "interpolated.txt").unlink()  # and an SfM frame the filter found an outlier: still an SfM image
     (trajectory / "interpolated.txt").write_text("".join(f"{Path(n).stem}\n" for n in frames + [outlier]))
     pipeline = Pipeline(scene)
-    assert pipeline.state("register_lidar").reason == "input trajectories changed"
+    assert pipeline.state("register_lidar").reason.startswith("config changed")
     start = ScanPoses(ws / "registration").of_model(model, video=True)
     pipeline.run(only="register_lidar")
 
@@ -244,10 +246,15 @@ def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth
 
     entries = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
     report = json.loads((ws / "registration" / "report.json").read_text())
-    assert report["interpolated_frames"]["images"] == 3 and report["images"]["images"] == 60
+    marked = [20, 21, 22, int(Path(outlier).stem)]  # and the localized frames within 3 of them
+    near = [f"videos/flight_orbit/frames/{k:06d}.jpg" for k in range(17, marked[-1] + 4)]
+    near = [n for n in near if n not in sfm_frames and n not in frames]
+    assert report["video_frames"]["images"] == 3 + len(near) and report["images"]["images"] == 60
     assert entries[outlier] == sfm_frames[outlier]
+    for name in near:  # localized well: confirmed at the pose they had
+        assert entries[name]["video_frame"] and entries[name]["pose_from"] == "similarity"
     for name in frames:
-        assert entries[name]["interpolated"] and entries[name]["status"] == "confirmed"
+        assert entries[name]["video_frame"] and entries[name]["status"] == "confirmed"
         assert entries[name]["pose_from"] == "scan"
         (start_m, start_deg), (after_m, after_deg) = off(start, name), off(after, name)
         # measured: from 62-64 mm, 0.92-0.93 deg to 30-48 mm, 0.24-0.34 deg (as localized: 17-21 mm,
@@ -258,8 +265,8 @@ def test_interpolated_video_frames_are_posed_against_the_scan(synth_small, synth
             assert np.allclose(after[name], pose, atol=1e-9), name
     from rdc.io.dataset_yaml import registration_block  # what the export's dataset.yaml says of them
 
-    assert registration_block(report)["interpolated_frames"] == {"posed_against_the_scan": 3, "confirmed": 3,
-                                                                 "take_the_scan_pose": 3}
+    assert registration_block(report)["video_frames"] == {"posed_against_the_scan": 3 + len(near),
+                                                          "confirmed": 3 + len(near), "take_the_scan_pose": 3}
 
 
 def test_smoothing_the_trajectories_again_leaves_the_registration_done(synth_small_registered, tmp_path):

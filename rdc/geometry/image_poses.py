@@ -54,7 +54,7 @@ class ImagePose:
     adjustment_moved_m: float | None = None  # the camera centre's move by the adjustment
     adjustment_moved_deg: float | None = None
     refined_camera: dict | None = None  # its camera (full size) where the adjustment refined its intrinsics
-    interpolated: bool = False  # a video frame filter_trajectories interpolated: its own pose, no anchor of others
+    video_frame: bool = False  # a video frame beyond the SfM's, posed after them: its own pose, no anchor of others
     evidence: Evidence | None = field(default=None, repr=False, compare=False)  # its correspondences (not written)
 
     def as_dict(self) -> dict:

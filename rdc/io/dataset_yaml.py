@@ -55,9 +55,9 @@ def registration_block(report: dict) -> dict:
         block["images"] = {"posed_against_the_scan": images["images"], "confirmed": images["confirmed"],
                            "held_out_error_px_median": _number(images.get("held_out_error_px_median"), 4),
                            "unconfirmed_without_ground_truth": sorted(images.get("unconfirmed", {}))}
-    frames = report.get("interpolated_frames")
-    if frames:  # the video frames filter_trajectories interpolated (register_lidar.pose_interpolated_frames)
-        block["interpolated_frames"] = {"posed_against_the_scan": frames["images"], "confirmed": frames["confirmed"],
+    frames = report.get("video_frames")
+    if frames:  # the video frames where the localization is weakest (register_lidar.pose_weak_frames)
+        block["video_frames"] = {"posed_against_the_scan": frames["images"], "confirmed": frames["confirmed"],
                                         "take_the_scan_pose": frames["posed_from_the_scan"]}
     return block
 

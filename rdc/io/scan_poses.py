@@ -70,17 +70,18 @@ class ScanPoses:
         """cam_from_lidar of a video's frames in order (None where the frame has no pose): each moved
         like the confirmed frames before and after it (their centre's shift and their rotation's
         change, both in the scan's frame, interpolated by frame index; held beyond the ends). A
-        confirmed frame whose pose filter_trajectories interpolated takes its own pose and moves no
-        other: its move is the interpolation's error, which its localized neighbours do not share."""
+        confirmed frame that register_lidar posed beyond the SfM's (`video_frame`: where the
+        localization is weakest) takes its own pose and moves no other: its move is its localization's
+        or interpolation's own error, which its neighbours do not share."""
         moved = self._moved_like_anchors(names, cam_from_model)
-        return [self.confirmed(name) if pose is not None and self.images.get(name, {}).get("interpolated")
+        return [self.confirmed(name) if pose is not None and self.images.get(name, {}).get("video_frame")
                 and self.confirmed(name) is not None else pose for name, pose in zip(names, moved)]
 
     def _moved_like_anchors(self, names: list[str], cam_from_model: list) -> list[np.ndarray | None]:
         similarity = [None if pose is None else self.similarity_pose(pose) for pose in cam_from_model]
         anchors = [(k, self.confirmed(name), similarity[k]) for k, name in enumerate(names)
                    if similarity[k] is not None and self.confirmed(name) is not None
-                   and not self.images[name].get("interpolated")]
+                   and not self.images[name].get("video_frame")]
         if not anchors:
             return similarity
         order = np.array([_frame_order(n)[1] if _frame_order(n)[0] == 0 else k for k, n in enumerate(names)], float)

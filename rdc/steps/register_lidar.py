@@ -94,9 +94,9 @@ def run(ctx: Context) -> None:
                                                               transform, verdict, chosen, options, photos, report)
 
     frames = []
-    if images is not None and section["pose_interpolated_frames"]:
-        frames = pose_interpolated_frames(ctx, scan, transform, images, options)
-        report["interpolated_frames"] = image_poses.summary(frames)
+    if images is not None and section["pose_weak_frames"]:
+        frames = pose_weak_frames(ctx, scan, transform, images, options)
+        report["video_frames"] = image_poses.summary(frames)
 
     quality = quality_report(source_xyz, cloud.xyz, transform, section, spacing)
     holes = uncovered_areas(quality["aligned"], quality["distances"], section["coverage_distance_m"],
@@ -116,7 +116,7 @@ def run(ctx: Context) -> None:
     if images is not None:
         log_image_poses(report["images"])
     if frames:
-        log_interpolated_frames(report["interpolated_frames"])
+        log_weak_frames(report["video_frames"])
     ctx.report.update({"method": report["method"], "scale": report["scale"], "verdict": verdict["status"],
                        "photos_confirmed": verdict.get("photos_confirmed"),
                        "median_error_px": verdict.get("median_error_px"),
@@ -205,14 +205,16 @@ def images_against_the_scan(ctx: Context, reconstruction, models: dict, scan: tu
     return images, left_out, transform
 
 
-def pose_interpolated_frames(ctx: Context, scan: tuple, transform: np.ndarray, images: list,
-                             options: dict) -> list[image_poses.ImagePose]:
-    """The video frames filter_trajectories interpolated (no pose from the localization, or one off
-    their neighbours'), each posed against the scan on its own from where its video's confirmed
-    images put it; a confirmed one takes that pose (ScanPoses.video). An SfM frame that the filter
-    found an outlier has its pose as an SfM image already.
-    In the turns of the large preset's grid flight, interpolated poses are 0.8-1.7 deg off the
-    truth; posed so, 0.02-0.10 deg."""
+def pose_weak_frames(ctx: Context, scan: tuple, transform: np.ndarray, images: list,
+                     options: dict) -> list[image_poses.ImagePose]:
+    """The video frames where the localization is weakest: those filter_trajectories interpolated (no
+    pose from the localization, or one off their neighbours') and those within weak_frame_margin
+    frames of one, each posed against the scan on its own from where its video's confirmed images
+    put it; a confirmed one takes that pose where clearly better (ScanPoses.video). SfM frames have
+    their pose as SfM images already. In the turns of the large preset's grid flight, the
+    interpolated poses were 0.6-1.8 deg off the truth and every localized frame more than 0.3 deg
+    off lay within 15 frames of one (up to 1.07 deg; beyond 15 frames at most 0.16); posed so,
+    0.01-0.10 deg."""
     scan_poses = ScanPoses.of(transform, {p.name: p.as_dict() for p in images})
     units = []
     for model_dir in sorted(ctx.read("trajectories").glob("*/model")):
@@ -222,9 +224,10 @@ def pose_interpolated_frames(ctx: Context, scan: tuple, transform: np.ndarray, i
             continue
         reconstruction = pycolmap.Reconstruction(str(model_dir))
         starts = scan_poses.of_model(reconstruction, video=True)
-        for image in sorted((reconstruction.image(i) for i in reconstruction.reg_image_ids()), key=lambda i: i.name):
-            if Path(image.name).stem in interpolated and image.name in starts \
-                    and image.name not in scan_poses.images:
+        ordered = sorted((reconstruction.image(i) for i in reconstruction.reg_image_ids()), key=lambda i: i.name)
+        weak = near(np.array([Path(i.name).stem in interpolated for i in ordered]), ctx.section["weak_frame_margin"])
+        for image in (i for i, is_weak in zip(ordered, weak) if is_weak):
+            if image.name in starts and image.name not in scan_poses.images:
                 camera = scan_poses.camera(image.name, CameraModel.from_pycolmap(image.camera))
                 units.append((ctx.workspace.root / image.name, image.name, camera,
                               np.asarray(image.cam_from_world().matrix()), starts[image.name], options, None))
@@ -232,16 +235,20 @@ def pose_interpolated_frames(ctx: Context, scan: tuple, transform: np.ndarray, i
         return []
     setup = Setup(image_poses.scan_state, scan)
     results = ctx.executor.map(image_poses.pose_image_unit, units, setup, ctx.section["image_workers"], ordered=True)
-    return [replace(pose, interpolated=True) for pose in
-            ctx.progress(results, "interpolated frames posed against the scan", total=len(units), unit="frame")]
+    return [replace(pose, video_frame=True) for pose in
+            ctx.progress(results, "weak video frames posed against the scan", total=len(units), unit="frame")]
 
 
-def log_interpolated_frames(summary: dict) -> None:
-    log.info(f"{summary['confirmed']} of {summary['images']} interpolated video frames confirmed against the scan, "
-             f"{summary['posed_from_the_scan']} of them posed by it"
+def near(flags: np.ndarray, margin: int) -> np.ndarray:
+    """Where `flags` (in frame order) or one of them at most `margin` frames away is set."""
+    return np.convolve(flags.astype(float), np.ones(2 * margin + 1))[margin:margin + len(flags)] > 0.5
+
+
+def log_weak_frames(summary: dict) -> None:
+    log.info(f"{summary['confirmed']} of {summary['images']} video frames where the localization is weakest (interpolated, "
+             f"or near one) confirmed against the scan, {summary['posed_from_the_scan']} of them posed by it"
              + (f" ({summary['moved_m_median'] * 1000:.1f} mm, {summary['moved_deg_median']:.3f} deg median from "
-                "their interpolated pose)" if summary["posed_from_the_scan"] else "")
-             + ("; the others keep their interpolated pose" if summary["confirmed"] < summary["images"] else ""))
+                "their pose before)" if summary["posed_from_the_scan"] else ""))
 
 
 def stop_or_warn_if_weak(ctx: Context, out: Path, verdict: dict, images: dict | None) -> None:
@@ -558,7 +565,7 @@ STEP = Step(
     config_keys=("register_lidar", "lidar"),
     config_files=("register_lidar.manual_matrix",),
     reads=("georegistered", "lidar", "sfm"),
-    optional_reads=(("trajectories", "register_lidar.pose_interpolated_frames"),),
+    optional_reads=(("trajectories", "register_lidar.pose_weak_frames"),),
     partial_reads=(("trajectories", interpolated_frames_digest),),
     writes=("registration",),
 )
