@@ -191,12 +191,17 @@ def test_each_step_records_its_own_peak_memory(root):
     """The manifest's peak_rss_gb is the step's own (sampled while it runs), not the process's
     maximum so far: a step holding 400 MB for 1.2 s shows it above what the process held when it
     began, the tiny step after it no more than what the process holds when it begins (in a long
-    test session the 400 MB freed may still be resident then, and then they are that step's too)."""
-    from rdc.step import Step
-
-    steps = [Step("hungry", "holds 400 MB", _hungry, writes=("hungry.txt",)),
-             Step("light", "reads a file", _light, reads=("hungry.txt",), writes=("light.txt",))]
-    Pipeline(toy_config(root), steps).run()
+    test session the 400 MB freed may still be resident then, and then they are that step's too).
+    The run is a fresh process: in a long test worker, memory freed by earlier tests stays resident
+    (an allocator that keeps it) and the 400 MB may not raise the resident size at all (seen twice
+    in whole suites: start and peak 2.054 and 2.091 GB)."""
+    script = ("import sys; from pathlib import Path; from rdc.pipeline import Pipeline; from rdc.step import Step; "
+              "from test_pipeline import _hungry, _light; from toy_steps import toy_config; "
+              "steps = [Step('hungry', 'holds 400 MB', _hungry, writes=('hungry.txt',)), "
+              "Step('light', 'reads a file', _light, reads=('hungry.txt',), writes=('light.txt',))]; "
+              "Pipeline(toy_config(Path(sys.argv[1])), steps).run()")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    subprocess.run([sys.executable, "-c", script, str(root)], check=True, env=env, capture_output=True)
     hungry, light = (json.loads((root / "ws" / ".rdc" / f"{name}.json").read_text())["peak_rss_gb"]
                      for name in ("hungry", "light"))
     hungry_start, light_start = (float((root / "ws" / f"{name}.txt").read_text()) for name in ("hungry", "light"))
