@@ -58,7 +58,7 @@ def registration_block(report: dict) -> dict:
     frames = report.get("video_frames")
     if frames:  # the video frames where the localization is weakest (register_lidar.pose_weak_frames)
         block["video_frames"] = {"posed_against_the_scan": frames["images"], "confirmed": frames["confirmed"],
-                                        "take_the_scan_pose": frames["posed_from_the_scan"]}
+                                 "take_the_scan_pose": frames["posed_from_the_scan"]}
     return block
 
 

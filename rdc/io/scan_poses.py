@@ -74,8 +74,12 @@ class ScanPoses:
         localization is weakest) takes its own pose and moves no other: its move is its localization's
         or interpolation's own error, which its neighbours do not share."""
         moved = self._moved_like_anchors(names, cam_from_model)
-        return [self.confirmed(name) if pose is not None and self.images.get(name, {}).get("video_frame")
-                and self.confirmed(name) is not None else pose for name, pose in zip(names, moved)]
+        alone = [self._posed_alone(name) for name in names]
+        return [own if pose is not None and own is not None else pose for pose, own in zip(moved, alone)]
+
+    def _posed_alone(self, name: str) -> np.ndarray | None:
+        """cam_from_lidar of a confirmed video frame register_lidar posed beyond the SfM's, else None."""
+        return self.confirmed(name) if self.images.get(name, {}).get("video_frame") else None
 
     def _moved_like_anchors(self, names: list[str], cam_from_model: list) -> list[np.ndarray | None]:
         similarity = [None if pose is None else self.similarity_pose(pose) for pose in cam_from_model]

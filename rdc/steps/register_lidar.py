@@ -231,12 +231,8 @@ def pose_weak_frames(ctx: Context, scan: tuple, transform: np.ndarray, images: l
                 camera = scan_poses.camera(image.name, CameraModel.from_pycolmap(image.camera))
                 units.append((ctx.workspace.root / image.name, image.name, camera,
                               np.asarray(image.cam_from_world().matrix()), starts[image.name], options, None))
-    if not units:
-        return []
-    setup = Setup(image_poses.scan_state, scan)
-    results = ctx.executor.map(image_poses.pose_image_unit, units, setup, ctx.section["image_workers"], ordered=True)
     return [replace(pose, video_frame=True) for pose in
-            ctx.progress(results, "weak video frames posed against the scan", total=len(units), unit="frame")]
+            pose_units(ctx, scan, units, "weak video frames posed against the scan", "frame")]
 
 
 def near(flags: np.ndarray, margin: int) -> np.ndarray:
@@ -245,8 +241,8 @@ def near(flags: np.ndarray, margin: int) -> np.ndarray:
 
 
 def log_weak_frames(summary: dict) -> None:
-    log.info(f"{summary['confirmed']} of {summary['images']} video frames where the localization is weakest (interpolated, "
-             f"or near one) confirmed against the scan, {summary['posed_from_the_scan']} of them posed by it"
+    log.info(f"{summary['confirmed']} of {summary['images']} video frames where the localization is weakest "
+             f"(interpolated, or near one) confirmed against the scan, {summary['posed_from_the_scan']} of them posed by it"
              + (f" ({summary['moved_m_median'] * 1000:.1f} mm, {summary['moved_deg_median']:.3f} deg median from "
                 "their pose before)" if summary["posed_from_the_scan"] else ""))
 
@@ -296,9 +292,16 @@ def pose_images(ctx: Context, reconstruction: pycolmap.Reconstruction, scan: tup
         units.append((ctx.workspace.root / image.name, image.name, CameraModel.from_pycolmap(image.camera),
                       cam_from_model, sim.transform_cam_from_world(cam_from_model), options,
                       photos.get(image.name)))
+    return pose_units(ctx, scan, units, "images posed against the scan", "image")
+
+
+def pose_units(ctx: Context, scan: tuple, units: list, description: str, unit: str) -> list[image_poses.ImagePose]:
+    """image_poses.pose_image_unit over `units`, in the executor's image_workers, with a progress bar."""
+    if not units:
+        return []
     setup = Setup(image_poses.scan_state, scan)
     results = ctx.executor.map(image_poses.pose_image_unit, units, setup, ctx.section["image_workers"], ordered=True)
-    return list(ctx.progress(results, "images posed against the scan", total=len(units), unit="image"))
+    return list(ctx.progress(results, description, total=len(units), unit=unit))
 
 
 def free_intrinsics(reconstruction: pycolmap.Reconstruction, models: dict) -> frozenset:
