@@ -135,7 +135,7 @@ def test_a_failed_global_search_says_what_it_tried(tmp_path):
     from rdc.config import SCHEMA
     from rdc.geometry.cloud_ops import to_open3d
     from rdc.geometry.global_search import SearchFailed, global_registration
-    from rdc.io.registration_files import json_default
+    from rdc.io.registration_files import json_default, write_failed_search
 
     rng = np.random.default_rng(0)
     xyz = np.concatenate([rng.uniform([-10, -10, 0], [10, 10, 0.1], (3000, 3)),
@@ -150,6 +150,21 @@ def test_a_failed_global_search_says_what_it_tried(tmp_path):
     assert tried["photos"] == [] and len(tried["hypotheses"]) == section["global_hypotheses"]
     assert all(len(h["matrix"]) == 4 and h["photos_posed"] == 0 for h in tried["hypotheses"])
     assert "no photo matches the scan" in str(failure.value)
+    rejected = tmp_path / "registration.rejected"  # an earlier weak run's reports there go
+    (rejected / "overlays").mkdir(parents=True)
+    (rejected / "overlays" / "image_0.jpg").write_bytes(b"old")
+    path = write_failed_search(rejected, failure.value.tried)
+    assert path == rejected / "search.json" and json.loads(path.read_text())["photos"] == []
+    assert not (rejected / "overlays").exists()
+
+
+def test_the_weak_video_frames_are_the_flagged_and_their_neighbours():
+    from rdc.io.registration_files import near
+
+    flags = np.zeros(12, bool)
+    flags[[0, 6]] = True
+    assert np.flatnonzero(near(flags, 2)).tolist() == [0, 1, 2, 4, 5, 6, 7, 8]
+    assert np.flatnonzero(near(flags, 0)).tolist() == [0, 6]
 
 
 def test_without_a_model_a_photo_of_another_place_gets_no_pose(small_scan_photo, shared_data, tmp_path):

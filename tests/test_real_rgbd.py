@@ -154,7 +154,7 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
     from rdc.geometry import image_to_scan as its
     from rdc.geometry.camera import CameraModel
     from rdc.io.pointcloud import read_point_cloud
-    from rdc.steps.register_lidar import image_options
+    from rdc.geometry.image_poses import image_options
     from rdc.config import SCHEMA
 
     root, truth, _ = icl_run
@@ -229,7 +229,8 @@ def test_a_weak_similarity_is_refitted_to_the_images_confirmed_alone(icl_run):
 
     from rdc.geometry.image_poses import ImagePose
     from rdc.geometry.image_poses import carry_a_weak_similarity as images_carry
-    from rdc.steps.register_lidar import refit_to_images
+    from rdc.geometry.image_poses import refit_to_images
+    from rdc.io.colmap import model_poses
 
     root, _, _ = icl_run
     ws = root / "workspace"
@@ -240,7 +241,7 @@ def test_a_weak_similarity_is_refitted_to_the_images_confirmed_alone(icl_run):
     images = [ImagePose(model.image(i).name, "confirmed", "", other.transform_cam_from_world(
         np.asarray(model.image(i).cam_from_world().matrix())).tolist(), 100, 80, 20, 1.0, 1.0, 0.0, 0.0, "scan")
         for i in model.reg_image_ids()]
-    refitted = Sim3.from_matrix(refit_to_images(model, images, good.matrix()))
+    refitted = Sim3.from_matrix(refit_to_images(model_poses(model), images, good.matrix()))
     np.testing.assert_allclose(refitted.matrix(), other.matrix(), atol=1e-6)
     options = {"min_photos": 3, "min_share": 0.5}
     assert images_carry({"confirmed": 4, "images": 5}, options) and not images_carry({"confirmed": 2, "images": 5}, options)

@@ -135,7 +135,7 @@ def test_global_registration_recovers_a_random_similarity(synth_small, synth_sma
     from rdc.geometry.global_search import camera_ups, global_registration
     from rdc.geometry.scan_registration import choose, refine
     from rdc.io.registration_files import load_photos, model_points, scan_appearance
-    from rdc.steps.register_lidar import image_options
+    from rdc.geometry.image_poses import image_options
 
     ws = Path(synth_small_registered["workspace"])
     rng = np.random.default_rng(seed)

@@ -376,6 +376,33 @@ def summary(poses: list[ImagePose]) -> dict:
             "without_evidence": {p.name: p.reason for p in poses if p.status == "no evidence"}}
 
 
+def image_options(section: dict) -> dict:
+    """The posing and judging options of register_lidar's config section."""
+    return {"pnp_max_error_px": section["pnp_max_error_px"], "min_inliers": section["verify_min_inliers"],
+            "max_error_px": section["verify_max_error_px"], "min_photos": section["verify_min_photos"],
+            "min_share": section["verify_min_share"], "min_held_out": section["image_min_held_out"]}
+
+
+def refit_to_images(cam_from_model: dict, images: list[ImagePose], transform: np.ndarray) -> np.ndarray:
+    """lidar_from_model that best takes the confirmed images' model poses (`cam_from_model`, by name)
+    onto their poses against the scan: what places the rest (the SfM points for the occlusion mesh,
+    the videos' frames); `transform` where no similarity fits."""
+    confirmed = [p for p in images if p.status == "confirmed"]
+    sim = its.similarity_between_poses([cam_from_model[p.name] for p in confirmed],
+                                       [np.asarray(p.cam_from_lidar) for p in confirmed])
+    return transform if sim is None else sim.matrix()
+
+
+def verdict_of_images(summary: dict, options: dict) -> dict:
+    """The run-level verdict where the images posed on their own are all the evidence (no model)."""
+    carried = carry_a_weak_similarity(summary, options)
+    needed = max(options["min_photos"], int(np.ceil(options["min_share"] * summary["images"])))
+    return {"status": "strong" if carried else "weak", "photos_checked": summary["images"],
+            "photos_confirmed": summary["confirmed"], "median_error_px": summary["held_out_error_px_median"],
+            "reasons": [] if carried else [f"{summary['confirmed']} of {summary['images']} photos confirmed against "
+                                           f"the scan on their own (need {needed})"]}
+
+
 def carry_a_weak_similarity(summary: dict, options: dict) -> bool:
     """Whether the images confirmed on their own are enough to go on when the similarity is weak."""
     return summary["confirmed"] >= max(options["min_photos"], options["min_share"] * summary["images"])

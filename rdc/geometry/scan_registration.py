@@ -213,3 +213,14 @@ def judge(photos, scan, transform, fitted: bool, options: dict) -> tuple[dict, l
     evidence = its.gather_evidence(photos, scan, Sim3.from_matrix(transform), window, options)
     rows = its.photo_scores(photos, evidence, Sim3.from_matrix(transform), fitted)
     return its.verdict(rows, options), rows
+
+
+def without_runaway_scale(results: dict, max_change: float) -> dict:
+    """The refinements of a georegistered model whose scale stayed within `max_change` of 1."""
+    kept = {method: transform for method, transform in results.items()
+            if abs(np.log(Sim3.from_matrix(transform).scale)) <= np.log(1 + max_change)}
+    if not kept:
+        scale = Sim3.from_matrix(next(iter(results.values()))).scale
+        raise UserError(f"ICP diverged: the scale ran away to {scale:.4f} from the georegistered 1.0 "
+                        f"(more than {max_change:.0%}); give register_lidar.manual_matrix")
+    return kept

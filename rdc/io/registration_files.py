@@ -4,6 +4,7 @@ report figure and the photo | render | blend overlays."""
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -18,7 +19,9 @@ from rdc.geometry.scan_registration import check_similarity
 from rdc.geometry.scan_view import render_scan
 from rdc.geometry.sim3 import Sim3
 from rdc.io.meshlab import read_mlp
+from rdc.io.scan_poses import IMAGE_POSES
 from rdc.plotting import pyplot
+from rdc.workspace import remove_path
 
 log = logging.getLogger("rdc.register_lidar")
 
@@ -205,3 +208,55 @@ def left_out_cameras(reconstruction: pycolmap.Reconstruction, models: dict) -> d
         if name.startswith("pictures/") and (group in refined or camera["known"]):
             out[name] = refined.get(group) or CameraModel.from_dict(camera)
     return out
+
+
+def free_intrinsics(reconstruction: pycolmap.Reconstruction, models: dict) -> frozenset:
+    """The images whose intrinsics the user did not fix (no camera.yaml, or its mode: prior)."""
+    fixed = set(models.get("fixed_cameras", []))
+    return frozenset(reconstruction.image(i).name for i in reconstruction.reg_image_ids()
+                     if reconstruction.image(i).camera_id not in fixed)
+
+
+def full_size_cameras(reconstruction: pycolmap.Reconstruction) -> dict:
+    """{image name: its camera (CameraModel) at its image's size}."""
+    return {reconstruction.image(i).name: CameraModel.from_pycolmap(reconstruction.image(i).camera)
+            for i in reconstruction.reg_image_ids()}
+
+
+def near(flags: np.ndarray, margin: int) -> np.ndarray:
+    """Where `flags` (in frame order) or one of them at most `margin` frames away is set."""
+    return np.convolve(flags.astype(float), np.ones(2 * margin + 1))[margin:margin + len(flags)] > 0.5
+
+
+def weak_video_frames(trajectories: Path, margin: int) -> list[tuple[pycolmap.Reconstruction, list]]:
+    """[(a video's trajectory model, its frames (pycolmap images) that filter_trajectories
+    interpolated or that lie within `margin` frames of one)], videos with none left out."""
+    out = []
+    for model_dir in sorted(Path(trajectories).glob("*/model")):
+        listed = model_dir.parent / "interpolated.txt"
+        interpolated = set(listed.read_text().split()) if listed.is_file() else set()
+        if not interpolated:
+            continue
+        reconstruction = pycolmap.Reconstruction(str(model_dir))
+        ordered = sorted((reconstruction.image(i) for i in reconstruction.reg_image_ids()), key=lambda i: i.name)
+        weak = near(np.array([Path(i.name).stem in interpolated for i in ordered]), margin)
+        out.append((reconstruction, [image for image, is_weak in zip(ordered, weak) if is_weak]))
+    return out
+
+
+def write_image_poses(out: Path, images: list, transform: np.ndarray, cameras: dict | None = None) -> None:
+    """image_poses.json; `cameras` ({name: CameraModel dict}) for the images no model holds."""
+    entries = {p.name: {**p.as_dict(), **({"camera": cameras[p.name]} if cameras and p.name in cameras else {})}
+               for p in images}
+    (out / IMAGE_POSES).write_text(json.dumps({"lidar_from_model": np.asarray(transform).tolist(), "images": entries},
+                                              indent=1, default=json_default))
+
+
+def write_failed_search(rejected: Path, tried: dict) -> Path:
+    """<rejected>/search.json (made afresh): the photos that judged and every hypothesis with its
+    matrix, correlation and the photos' matches (the step's own output is never published)."""
+    remove_path(rejected)
+    rejected.mkdir(parents=True)
+    path = rejected / "search.json"
+    path.write_text(json.dumps(tried, indent=1, default=json_default))
+    return path

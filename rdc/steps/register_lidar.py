@@ -38,14 +38,16 @@ from rdc.geometry import image_to_scan as its
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.cloud_ops import median_spacing, registration_target
 from rdc.geometry.global_search import SearchFailed, camera_ups, global_registration
-from rdc.geometry.scan_registration import choose, quality_report, refine, uncovered_areas
+from rdc.geometry.scan_registration import choose, quality_report, refine, uncovered_areas, without_runaway_scale
 from rdc.geometry.sim3 import Sim3
+from rdc.io.colmap import model_poses
 from rdc.io.meshlab import write_mlp
 from rdc.io.pointcloud import read_point_cloud, write_ply
-from rdc.io.scan_poses import IMAGE_POSES, ScanPoses
-from rdc.io.registration_files import (json_default, left_out_cameras, load_photos, model_cameras_and_poses,
-                                       model_points, plot_report, read_manual_matrix, scan_appearance,
-                                       write_image_overlays, write_overlays)
+from rdc.io.scan_poses import ScanPoses
+from rdc.io.registration_files import (free_intrinsics, full_size_cameras, json_default, left_out_cameras,
+                                       load_photos, model_cameras_and_poses, model_points, plot_report,
+                                       read_manual_matrix, scan_appearance, weak_video_frames, write_failed_search,
+                                       write_image_overlays, write_image_poses, write_overlays)
 from rdc.step import Context, Step
 from rdc.workspace import interpolated_frames_digest, remove_path
 
@@ -74,7 +76,7 @@ def run(ctx: Context) -> None:
     cloud, spacing, target, scan = read_scan(ctx)
     photos = load_photos(ctx.workspace.root, reconstruction, section["verify_photos"], ctx.progress) \
         if scan is not None else {}
-    options = image_options(section)
+    options = image_poses.image_options(section)
     report = {"georegistered": georegistered, "photos_checked": len(photos)}
 
     fitted = section["refine"] or manual is None
@@ -161,7 +163,7 @@ def candidate_similarities(ctx: Context, reconstruction, source_xyz, target, spa
         except SearchFailed as failure:
             init = similarity_from_scanner_views(ctx, photos, scan, sensor, options)
             if init is None:
-                tried = write_failed_search(ctx, failure.tried)
+                tried = write_failed_search(ctx.workspace.root / REJECTED, failure.tried)
                 raise UserError(f"{failure}, nor do the photos posed from where the scanner stood; what was "
                                 f"tried is in {tried}: give register_lidar.manual_matrix (a 4x4 text file or a "
                                 "MeshLab .mlp)") from None
@@ -173,17 +175,6 @@ def candidate_similarities(ctx: Context, reconstruction, source_xyz, target, spa
     return results
 
 
-def without_runaway_scale(results: dict, max_change: float) -> dict:
-    """The refinements of a georegistered model whose scale stayed within `max_change` of 1."""
-    kept = {method: transform for method, transform in results.items()
-            if abs(np.log(Sim3.from_matrix(transform).scale)) <= np.log(1 + max_change)}
-    if not kept:
-        scale = Sim3.from_matrix(next(iter(results.values()))).scale
-        raise UserError(f"ICP diverged: the scale ran away to {scale:.4f} from the georegistered 1.0 "
-                        f"(more than {max_change:.0%}); give register_lidar.manual_matrix")
-    return kept
-
-
 def images_against_the_scan(ctx: Context, reconstruction, models: dict, scan: tuple, sensor, transform: np.ndarray,
                             verdict: dict, chosen: str, options: dict, photos: dict, report: dict):
     """(images, left-out cameras, lidar_from_model): every image posed against the scan on its own,
@@ -192,8 +183,11 @@ def images_against_the_scan(ctx: Context, reconstruction, models: dict, scan: tu
     images = pose_images(ctx, reconstruction, scan, Sim3.from_matrix(transform), options, photos)
     carried = image_poses.carry_a_weak_similarity(image_poses.summary(images), options)
     if verdict["status"] != "strong" and carried:
-        transform = refit_to_images(reconstruction, images, transform)
-        report["similarity_refitted_to_the_images"] = True
+        refitted = image_poses.refit_to_images(model_poses(reconstruction), images, transform)
+        report["similarity_refitted_to_the_images"] = refitted is not transform
+        if refitted is not transform:
+            log.info("the similarity refitted to the images confirmed against the scan")
+        transform = refitted
     left_out = left_out_cameras(reconstruction, models)
     if left_out:
         images += pose_left_out(ctx, scan, sensor, images, left_out, options)
@@ -217,27 +211,15 @@ def pose_weak_frames(ctx: Context, scan: tuple, transform: np.ndarray, images: l
     0.01-0.10 deg."""
     scan_poses = ScanPoses.of(transform, {p.name: p.as_dict() for p in images})
     units = []
-    for model_dir in sorted(ctx.read("trajectories").glob("*/model")):
-        listed = model_dir.parent / "interpolated.txt"
-        interpolated = set(listed.read_text().split()) if listed.is_file() else set()
-        if not interpolated:
-            continue
-        reconstruction = pycolmap.Reconstruction(str(model_dir))
+    for reconstruction, frames in weak_video_frames(ctx.read("trajectories"), ctx.section["weak_frame_margin"]):
         starts = scan_poses.of_model(reconstruction, video=True)
-        ordered = sorted((reconstruction.image(i) for i in reconstruction.reg_image_ids()), key=lambda i: i.name)
-        weak = near(np.array([Path(i.name).stem in interpolated for i in ordered]), ctx.section["weak_frame_margin"])
-        for image in (i for i, is_weak in zip(ordered, weak) if is_weak):
+        for image in frames:
             if image.name in starts and image.name not in scan_poses.images:
                 camera = scan_poses.camera(image.name, CameraModel.from_pycolmap(image.camera))
                 units.append((ctx.workspace.root / image.name, image.name, camera,
                               np.asarray(image.cam_from_world().matrix()), starts[image.name], options, None))
     return [replace(pose, video_frame=True) for pose in
             pose_units(ctx, scan, units, "weak video frames posed against the scan", "frame")]
-
-
-def near(flags: np.ndarray, margin: int) -> np.ndarray:
-    """Where `flags` (in frame order) or one of them at most `margin` frames away is set."""
-    return np.convolve(flags.astype(float), np.ones(2 * margin + 1))[margin:margin + len(flags)] > 0.5
 
 
 def log_weak_frames(summary: dict) -> None:
@@ -269,17 +251,6 @@ def stop_or_warn_if_weak(ctx: Context, out: Path, verdict: dict, images: dict | 
 REJECTED = "registration.rejected"
 
 
-def write_failed_search(ctx: Context, tried: dict) -> Path:
-    """registration.rejected/search.json: the photos that judged and every hypothesis with its
-    matrix, correlation and the photos' matches (the step's own output is never published)."""
-    rejected = ctx.workspace.root / REJECTED
-    remove_path(rejected)
-    rejected.mkdir(parents=True)
-    path = rejected / "search.json"
-    path.write_text(json.dumps(tried, indent=1, default=json_default))
-    return path
-
-
 def pose_images(ctx: Context, reconstruction: pycolmap.Reconstruction, scan: tuple, sim: Sim3,
                 options: dict, photos: dict) -> list[image_poses.ImagePose]:
     """Every registered image (photos and the videos' SfM frames) posed against the scan on its own,
@@ -302,19 +273,6 @@ def pose_units(ctx: Context, scan: tuple, units: list, description: str, unit: s
     setup = Setup(image_poses.scan_state, scan)
     results = ctx.executor.map(image_poses.pose_image_unit, units, setup, ctx.section["image_workers"], ordered=True)
     return list(ctx.progress(results, description, total=len(units), unit=unit))
-
-
-def free_intrinsics(reconstruction: pycolmap.Reconstruction, models: dict) -> frozenset:
-    """The images whose intrinsics the user did not fix (no camera.yaml, or its mode: prior)."""
-    fixed = set(models.get("fixed_cameras", []))
-    return frozenset(reconstruction.image(i).name for i in reconstruction.reg_image_ids()
-                     if reconstruction.image(i).camera_id not in fixed)
-
-
-def full_size_cameras(reconstruction: pycolmap.Reconstruction) -> dict:
-    """{image name: its camera (CameraModel) at its image's size}."""
-    return {reconstruction.image(i).name: CameraModel.from_pycolmap(reconstruction.image(i).camera)
-            for i in reconstruction.reg_image_ids()}
 
 
 def adjust_jointly(ctx: Context, images: list, options: dict, free: frozenset = frozenset(),
@@ -354,18 +312,6 @@ def adjust_jointly(ctx: Context, images: list, options: dict, free: frozenset = 
     return adjustment
 
 
-def refit_to_images(reconstruction: pycolmap.Reconstruction, images: list, transform: np.ndarray) -> np.ndarray:
-    """The similarity that best takes the confirmed images' SfM poses onto their poses against the
-    scan: what places the rest (the SfM points for the occlusion mesh, the videos' frames)."""
-    confirmed = [p for p in images if p.status == "confirmed"]
-    model = [np.asarray(reconstruction.find_image_with_name(p.name).cam_from_world().matrix()) for p in confirmed]
-    sim = its.similarity_between_poses(model, [np.asarray(p.cam_from_lidar) for p in confirmed])
-    if sim is None:
-        return transform
-    log.info(f"the similarity refitted to the {len(confirmed)} images confirmed against the scan")
-    return sim.matrix()
-
-
 def log_image_poses(summary: dict) -> None:
     log.info(f"{summary['confirmed']} of {summary['images']} images confirmed against the scan on their own, "
              f"{summary['posed_from_the_scan']} of them better posed by it than by the similarity"
@@ -387,14 +333,6 @@ def log_image_poses(summary: dict) -> None:
     if len(unconfirmed) > len(photos):
         log.info(f"{len(unconfirmed) - len(photos)} video frames of the SfM not confirmed against the scan: their "
                  "videos follow the confirmed frames")
-
-
-def write_image_poses(out: Path, images: list, transform: np.ndarray, cameras: dict | None = None) -> None:
-    """image_poses.json; `cameras` ({name: CameraModel dict}) for the images no model holds."""
-    entries = {p.name: {**p.as_dict(), **({"camera": cameras[p.name]} if cameras and p.name in cameras else {})}
-               for p in images}
-    (out / IMAGE_POSES).write_text(json.dumps({"lidar_from_model": np.asarray(transform).tolist(), "images": entries},
-                                              indent=1, default=json_default))
 
 
 def write_outputs(ctx, out, transform, report, quality, source_xyz, source_rgb, photos, scan) -> None:
@@ -427,18 +365,8 @@ def run_without_model(ctx: Context, models: dict) -> None:
     """The SfM made no model: each photo posed against the scan on its own, from candidate views
     where the scanner stood, then from where the photos confirmed stand (rdc.geometry.scan_views).
     The images' poses are in the scan's frame: the similarity is the identity."""
-    section, options = ctx.section, image_options(ctx.section)
-    cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
-    appearance = scan_appearance(cloud)
-    failure = f"sfm: {models['failed']}"
-    if appearance is None:
-        raise UserError(f"{failure}, and the scan has neither colour nor intensity to pose the photos against: "
-                        "add photos that overlap more, or give a coloured scan")
-    if cloud.sensor is None or not np.isfinite(cloud.sensor).all(axis=1).any():
-        raise UserError(f"{failure}, and the scan does not say where the scanner stood (sensor_x/y/z, a trajectory "
-                        "or prepare_lidar.sensor_positions): there is no view of it to pose the photos from")
-    spacing = json.loads((ctx.read("lidar") / "summary.json").read_text())["median_spacing_m"]
-    scan = (cloud.xyz, appearance, spacing)
+    section, options = ctx.section, image_poses.image_options(ctx.section)
+    cloud, scan = scan_to_pose_alone(ctx, f"sfm: {models['failed']}")
     cameras = {n: c for n, c in models["not_registered_cameras"].items() if n.startswith("pictures/")}
     known = {n: CameraModel.from_dict(c) for n, c in cameras.items() if c["known"]}
     images = {n: image_poses.not_posed(n, "its intrinsics are unknown: give its group a camera.yaml", 0, "no evidence")
@@ -446,27 +374,12 @@ def run_without_model(ctx: Context, models: dict) -> None:
     scanner = scan_views.scanner_views(cloud.xyz, cloud.sensor)
     log.info(f"no model to start from: {len(known)} photos posed against {len(scanner)} views of the scan from where "
              "the scanner stood")
-    posed, tried = pose_from_views(ctx, scan, known, scanner, options)
-    anchors = [(np.asarray(p.cam_from_lidar), n) for n, p in sorted(posed.items()) if p.status == "confirmed"]
-    retry = {n: known[n] for n, p in posed.items() if p.status != "confirmed"}
-    if retry and anchors:
-        log.info(f"{len(retry)} photos not confirmed: posed again from the views of the {len(anchors)} confirmed")
-        again, tried_again = pose_from_views(ctx, scan, retry, anchors, options)
-        for name, pose in again.items():
-            tried[name] = [tried[name], tried_again[name]]
-            if pose.status == "confirmed" or posed[name].status == "no evidence":
-                posed[name] = pose
+    posed, tried = pose_from_scanner_then_confirmed(ctx, scan, known, scanner, options)
     images.update(posed)
     ordered = [images[n] for n in sorted(images)]
     adjustment = adjust_jointly(ctx, ordered, options)
     summary = image_poses.summary(ordered)
-    carried = image_poses.carry_a_weak_similarity(summary, options)
-    verdict = {"status": "strong" if carried else "weak",
-               "photos_checked": len(ordered), "photos_confirmed": summary["confirmed"],
-               "median_error_px": summary["held_out_error_px_median"],
-               "reasons": [] if carried else [
-                   f"{summary['confirmed']} of {len(ordered)} photos confirmed against the scan on their own (need "
-                   f"{max(options['min_photos'], int(np.ceil(options['min_share'] * len(ordered))))})"]}
+    verdict = image_poses.verdict_of_images(summary, options)
     report = {"method": "photos against the scan (no SfM model)", "georegistered": False,
               "sfm_failed": models["failed"], "scale": 1.0, "images": summary, "joint_adjustment": adjustment,
               "verdict": verdict,
@@ -495,6 +408,39 @@ def run_without_model(ctx: Context, models: dict) -> None:
     ctx.report.update({"method": report["method"], "scale": 1.0, "verdict": verdict["status"],
                        "photos_confirmed": summary["confirmed"], "median_error_px": summary["held_out_error_px_median"],
                        "residual_median_m": None})
+
+
+def scan_to_pose_alone(ctx: Context, failure: str) -> tuple:
+    """(cloud, (xyz, appearance, spacing)) of a scan the photos can be posed against with no model:
+    one with colour or intensity that says where the scanner stood."""
+    cloud = read_point_cloud(ctx.read("lidar") / "cloud.ply")
+    appearance = scan_appearance(cloud)
+    if appearance is None:
+        raise UserError(f"{failure}, and the scan has neither colour nor intensity to pose the photos against: "
+                        "add photos that overlap more, or give a coloured scan")
+    if cloud.sensor is None or not np.isfinite(cloud.sensor).all(axis=1).any():
+        raise UserError(f"{failure}, and the scan does not say where the scanner stood (sensor_x/y/z, a trajectory "
+                        "or prepare_lidar.sensor_positions): there is no view of it to pose the photos from")
+    spacing = json.loads((ctx.read("lidar") / "summary.json").read_text())["median_spacing_m"]
+    return cloud, (cloud.xyz, appearance, spacing)
+
+
+def pose_from_scanner_then_confirmed(ctx: Context, scan: tuple, cameras: dict, scanner: list,
+                                     options: dict) -> tuple[dict, dict]:
+    """pose_from_views from the scanner's views, then, for the photos not confirmed, from the views
+    of those confirmed (a photo keeps its second pose where confirmed, or where the first had no
+    evidence)."""
+    posed, tried = pose_from_views(ctx, scan, cameras, scanner, options)
+    anchors = [(np.asarray(p.cam_from_lidar), n) for n, p in sorted(posed.items()) if p.status == "confirmed"]
+    retry = {n: cameras[n] for n, p in posed.items() if p.status != "confirmed"}
+    if retry and anchors:
+        log.info(f"{len(retry)} photos not confirmed: posed again from the views of the {len(anchors)} confirmed")
+        again, tried_again = pose_from_views(ctx, scan, retry, anchors, options)
+        for name, pose in again.items():
+            tried[name] = [tried[name], tried_again[name]]
+            if pose.status == "confirmed" or posed[name].status == "no evidence":
+                posed[name] = pose
+    return posed, tried
 
 
 def similarity_from_scanner_views(ctx: Context, photos: dict, scan: tuple | None, sensor: np.ndarray | None,
@@ -553,12 +499,6 @@ def pose_from_views(ctx: Context, scan: tuple, cameras: dict, poses: list, optio
                                                              unit="photo")):
             posed[name], tried[name] = pose, attempt
     return posed, tried
-
-
-def image_options(section: dict) -> dict:
-    return {"pnp_max_error_px": section["pnp_max_error_px"], "min_inliers": section["verify_min_inliers"],
-            "max_error_px": section["verify_max_error_px"], "min_photos": section["verify_min_photos"],
-            "min_share": section["verify_min_share"], "min_held_out": section["image_min_held_out"]}
 
 
 STEP = Step(
