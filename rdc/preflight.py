@@ -50,6 +50,9 @@ COST = {
                                            # preset's 400 images posed in 6.5 min at 20M points)
     "register_s_per_adjusted_image": 0.82,  # ... the joint adjustment of the posed images, intrinsics free (the
                                             # large preset's 400 images of 640x480, 208k tracks: 326 s, one thread)
+    "register_weak_frame_share": 0.037,  # ... the video frames it poses as images too, where the localization is
+                                         # weakest (pose_weak_frames): the large preset's 186 of 5,000, the small
+                                         # scene's none; about 1 s each at 640x480 and 20M points
     "register_s_per_check_point": 9.8e-8,  # ... a checked photo's renders of the scan, one per similarity judged
                                            # (the large preset: 30 photos checked in 78 s at 20M points)
     "render_s_per_frame_mpx": 0.30,     # occlusion + ground-truth depth of a frame
@@ -288,6 +291,8 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     sfm_images = sum(n for n, _ in sift)
     posed = sfm_images if config.get("register_lidar", {}).get("image_poses", True) else 0
     adjusted = posed if config.get("register_lidar", {}).get("joint_adjustment", True) else 0
+    if posed and config.get("register_lidar", {}).get("pose_weak_frames", True):
+        posed += COST["register_weak_frame_share"] * sum(n for n, _, _ in videos_px)  # after the adjustment
     render_mpx = max((_capped_mpx(px, a, 1024) for _, px, a in photos_px + videos_px), default=0.0)
     export_factor = 2 if config.get("export", {}).get("undistort") else 1
     strides = set(config.get("render_flow", {}).get("strides", [1]) or [])
