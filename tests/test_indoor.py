@@ -16,26 +16,34 @@ from rdc.io.poses import read_poses_txt
 from rdc.pipeline import Pipeline
 
 
-def _camera_errors(root: Path) -> np.ndarray:
-    """(N, 2) centre error (scene metres) and rotation error (deg) of every registered image."""
+def _camera_errors(root: Path, rendered: bool = False) -> np.ndarray:
+    """(N, 2) centre error (scene metres) and rotation error (deg) of every SfM image through the
+    similarity, or (`rendered`) of every frame at the pose its ground truth was rendered at."""
+    from rdc.report_summary import rendered_poses
+
     ws = root / "workspace"
     local_from_scene = Sim3(1.0, np.eye(3), -np.loadtxt(ws / "centroid.txt")).compose(
         Sim3.from_matrix(np.loadtxt(root / "truth" / "lidar_from_scene.txt")))
     lidar_from_model = Sim3.from_matrix(np.loadtxt(ws / "registration" / "lidar_from_model.txt"))
     model = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
+    at_render = rendered_poses(ws) if rendered else {}
     center = lambda pose: -pose[:, :3].T @ pose[:, 3]  # noqa: E731
     errors = []
     for sequence in ("phone_photos", "walk"):
         names = (root / "truth" / sequence / "frames.txt").read_text().split()
         for name, pose in zip(names, read_poses_txt(root / "truth" / sequence / "cam_from_world.txt")):
-            for image_name in (f"pictures/{sequence}/{name}.jpg", f"videos/{sequence}/frames/{name}.jpg"):
-                image = model.find_image_with_name(image_name)
-                if image is None:
-                    continue
-                estimated = lidar_from_model.transform_cam_from_world(np.asarray(image.cam_from_world().matrix()))
-                true = local_from_scene.transform_cam_from_world(pose)
-                errors.append((np.linalg.norm(center(estimated) - center(true)) / local_from_scene.scale,
-                               rotation_angle_deg(estimated[:, :3], true[:, :3])))
+            if rendered:
+                estimated = at_render.get(sequence, {}).get(name)
+            else:
+                image = next(filter(None, (model.find_image_with_name(n) for n in (
+                    f"pictures/{sequence}/{name}.jpg", f"videos/{sequence}/frames/{name}.jpg"))), None)
+                estimated = None if image is None else lidar_from_model.transform_cam_from_world(
+                    np.asarray(image.cam_from_world().matrix()))
+            if estimated is None:
+                continue
+            true = local_from_scene.transform_cam_from_world(pose)
+            errors.append((np.linalg.norm(center(estimated) - center(true)) / local_from_scene.scale,
+                           rotation_angle_deg(estimated[:, :3], true[:, :3])))
     return np.array(errors)
 
 
@@ -67,11 +75,14 @@ def test_indoor_preset_end_to_end(tmp_path, capsys):
     config["render_depth"] = {**config.get("render_depth", {}), "density": "dense"}
     (tmp_path / "scene.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     Pipeline(load_config(tmp_path / "scene.yaml")).run()
-    errors = _camera_errors(tmp_path)
+    errors, rendered = _camera_errors(tmp_path), _camera_errors(tmp_path, rendered=True)
     with capsys.disabled():
-        print(f"\nindoor: {len(errors)} images, centre error median {np.median(errors[:, 0]) * 1000:.1f} mm, "
-              f"rotation median {np.median(errors[:, 1]):.3f} deg")
+        print(f"\nindoor: {len(errors)} SfM images through the similarity, centre error median "
+              f"{np.median(errors[:, 0]) * 1000:.1f} mm, rotation median {np.median(errors[:, 1]):.3f} deg; "
+              f"{len(rendered)} frames at their ground truth's pose: {np.median(rendered[:, 0]) * 1000:.1f} mm, "
+              f"{np.median(rendered[:, 1]):.3f} deg")
     assert np.median(errors[:, 0]) < 0.01 and np.median(errors[:, 1]) < 0.2
+    assert np.median(rendered[:, 0]) < 0.01 and np.median(rendered[:, 1]) < 0.2
     for label, measured_only in (("dense", False), ("measured", True)):
         figures = _depth_figures(tmp_path, measured_only)
         with capsys.disabled():
