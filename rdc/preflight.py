@@ -42,7 +42,7 @@ COST = {
     "cloud_bytes_per_point": 60.0,      # prepare_lidar's float32 copies (+ colours, normals)
     "process_bytes": 0.5e9,             # rdc's own process with its libraries loaded, before any data
     "memory_bytes_per_cloud_point": 150.0,   # prepare_lidar: chunks, cleaning (10M points 1.98 GB, 20M 3.5 GB)
-    "sfm_s_per_image_mpx": 3.3,         # SIFT + matching + mapping, per sampled image of a 60-image SfM
+    "sfm_s_per_image_mpx": 2.5,         # SIFT + matching + mapping, per sampled image of a 60-image SfM
     "localize_s_per_frame_mpx": 1.14,   # extraction + matching + PnP of a video frame
     "register_s_per_image_mpx": 2.03,   # register_lidar: an image's renders + matching (the 30 checked photos,
                                         # then every image of the model posed on its own: the small scene's 57 s)
@@ -80,9 +80,10 @@ FOOTPRINT_SHARE = 0.5
 GRAPH_CUT_BUDGET_BYTES_PER_POINT = 6000.0  # rdc.geometry.tiled_mesh's tile budget: points per GB of memory_gb
 TILE_FILL = 0.7  # the largest tile against its budget (8 tiles of at most 0.93M points for 1.33M allowed)
 MEASURED_ON_CORES = 2
-# The SfM's cost per image grows with the images (more pairs, bundle adjustments of more images): 61 s
-# for the small scene's 60 images, 1,059 s for the large preset's 400 (0.31 Mpx each): t ~ n^1.5.
-SFM_REFERENCE_IMAGES, SFM_EXPONENT = 60, 1.5
+# The SfM's cost per image grows with the images (more pairs, bundle adjustments of more images): with
+# sfm.lean_mapping, 46 s for the small scene's 60 images, 519 s for the large preset's 400 (0.31 Mpx each),
+# both on 2 idle cores: t ~ n^1.28 (COLMAP's mapping: 61 s and 1,059 s, n^1.5).
+SFM_REFERENCE_IMAGES, SFM_EXPONENT = 60, 1.28
 # export.formats beside kitti, per frame pixel (the small scene's 148 frames): their own depth files
 # and (colmap) the undistorted images; the other images are links.
 FORMAT_BYTES_PER_PX = {"colmap": 0.35, "nerfstudio": 0.25, "tum": 0.15, "eth3d": 4.3}
