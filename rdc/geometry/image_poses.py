@@ -396,7 +396,7 @@ def refit_to_images(cam_from_model: dict, images: list[ImagePose], transform: np
 def verdict_of_images(summary: dict, options: dict) -> dict:
     """The run-level verdict where the images posed on their own are all the evidence (no model)."""
     carried = carry_a_weak_similarity(summary, options)
-    needed = max(options["min_photos"], int(np.ceil(options["min_share"] * summary["images"])))
+    needed = images_needed(summary["images"], options)
     return {"status": "strong" if carried else "weak", "photos_checked": summary["images"],
             "photos_confirmed": summary["confirmed"], "median_error_px": summary["held_out_error_px_median"],
             "reasons": [] if carried else [f"{summary['confirmed']} of {summary['images']} photos confirmed against "
@@ -405,7 +405,12 @@ def verdict_of_images(summary: dict, options: dict) -> dict:
 
 def carry_a_weak_similarity(summary: dict, options: dict) -> bool:
     """Whether the images confirmed on their own are enough to go on when the similarity is weak."""
-    return summary["confirmed"] >= max(options["min_photos"], options["min_share"] * summary["images"])
+    return summary["confirmed"] >= images_needed(summary["images"], options)
+
+
+def images_needed(count: int, options: dict) -> int:
+    """How many of `count` images must be confirmed on their own to carry a weak similarity."""
+    return max(options["min_photos"], int(np.ceil(options["min_share"] * count)))
 
 
 def contradicted(confirmed: list[ImagePose]) -> bool:

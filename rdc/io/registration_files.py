@@ -164,7 +164,7 @@ def json_default(value):
 def model_cameras_and_poses(reconstruction: pycolmap.Reconstruction, sim: Sim3) -> tuple[dict, dict]:
     """({name: CameraModel}, {name: cam_from_lidar through `sim`}) of a model's registered images."""
     images = [reconstruction.image(i) for i in reconstruction.reg_image_ids()]
-    return ({image.name: CameraModel.from_pycolmap(image.camera) for image in images},
+    return (full_size_cameras(reconstruction),
             {image.name: sim.transform_cam_from_world(np.asarray(image.cam_from_world().matrix())) for image in images})
 
 
