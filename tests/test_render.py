@@ -74,13 +74,15 @@ MODELS = [("SIMPLE_PINHOLE", [500.3, 320.1, 240.7]), ("PINHOLE", [500.3, 505.1, 
 
 
 @pytest.mark.parametrize("model, params", MODELS)
-def test_the_one_pass_projection_is_colmaps_to_the_last_bit(model, params):
+def test_the_one_pass_projection_is_colmaps_to_the_last_bit(model, params, monkeypatch):
     """rdc.geometry.frustum's projection of the common models against pycolmap's img_from_cam, and its
     one-pass visibility against the path through pycolmap (points_in_view, img_from_cam, unoccluded):
     the same points, pixels and depths, bit for bit."""
     import pycolmap
 
-    from rdc.geometry.frustum import PROJECTED_MODELS, img_from_cam, points_in_view, unoccluded, visible_in_view
+    from rdc.geometry import frustum
+    from rdc.geometry.frustum import (PROJECTED_MODELS, img_from_cam, points_in_view, unoccluded, visible_in_slices,
+                                      visible_in_view)
     from rdc.geometry.poses import look_at
 
     rng = np.random.default_rng(1)
@@ -102,6 +104,13 @@ def test_the_one_pass_projection_is_colmaps_to_the_last_bit(model, params):
         fast = visible_in_view(xyz, rotation, translation, 0.05, 0.9, PROJECTED_MODELS[model],
                                np.asarray(params, float), occlusion, 0.01, keep)
         assert len(slow[0]) > 10_000 and all(np.array_equal(a, b) for a, b in zip(slow, fast))
+        # in threads, over two slices cut into pieces of 50,000 points, joined in order: the same arrays
+        monkeypatch.setattr(frustum, "PIECE_POINTS", 50_000)
+        parts = list(visible_in_slices(xyz, [slice(0, 120_000), slice(120_000, 300_000)], rotation, translation,
+                                       0.05, 0.9, PROJECTED_MODELS[model], np.asarray(params, float), occlusion,
+                                       0.01, keep, threads=3))
+        threaded = [np.concatenate(arrays) for arrays in zip(*parts)]
+        assert len(parts) == 3 + 4 and all(a.dtype == b.dtype and np.array_equal(a, b) for a, b in zip(fast, threaded))
 
 
 @pytest.mark.parametrize("model, params", MODELS)

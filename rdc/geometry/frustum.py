@@ -3,7 +3,10 @@ chunks of bounded size (a 100M-point cloud renders without a second copy of it p
 
 from __future__ import annotations
 
+import os
 import weakref
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
@@ -201,7 +204,40 @@ def img_from_cam(points, kind, params):
     return out
 
 
-@numba.njit(cache=True)
+def visible_in_slices(xyz, slices, rotation, translation, min_depth, radius2, kind, params, occlusion, threshold,
+                      keep_without_occluder, threads: int | None = None):
+    """visible_in_view over `slices` of `xyz` (a frame's chunks of blocks), cut into pieces of at
+    most PIECE_POINTS, `threads` pieces at a time (it releases the GIL): per piece, in order, (index
+    into xyz, flat pixel, depth), the same arrays as one call per slice. Threads, not numba's parallel
+    loops: frames render in forked processes, and GNU OpenMP (numba's threading layer here) aborts a
+    forked child that uses it."""
+    pieces = [slice(start, min(start + PIECE_POINTS, part.stop))
+              for part in slices for start in range(part.start, part.stop, PIECE_POINTS)]
+
+    def visible(piece: slice):
+        index, flat, depth = visible_in_view(xyz[piece], rotation, translation, min_depth, radius2, kind, params,
+                                             occlusion, threshold, keep_without_occluder)
+        return index + piece.start, flat, depth
+
+    threads = min(threads or os.cpu_count() or 1, MAX_THREADS, len(pieces))
+    if threads <= 1:
+        yield from map(visible, pieces)
+        return
+    with ThreadPoolExecutor(threads) as pool:
+        running = deque()
+        for piece in pieces:
+            running.append(pool.submit(visible, piece))
+            if len(running) > 2 * threads:  # a few pieces in flight: memory stays bounded
+                yield running.popleft().result()
+        while running:
+            yield running.popleft().result()
+
+
+PIECE_POINTS = 500_000
+MAX_THREADS = 8
+
+
+@numba.njit(cache=True, nogil=True)
 def visible_in_view(xyz, rotation, translation, min_depth, radius2, kind, params, occlusion, threshold,
                     keep_without_occluder):
     """points_in_view, the projection and unoccluded in one pass over `xyz` (no array of the chunk's

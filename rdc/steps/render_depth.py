@@ -10,7 +10,7 @@ z <= occlusion z + `occlusion_depth_threshold_m`, the nearest per pixel; inf whe
 A first pass counts the frames that see each point unoccluded; points fewer than `min_views` frames
 see give no ground truth (one frame alone often sees a point through a gap of the occlusion mesh).
 The cloud is sorted into blocks: a frame only projects the points of the blocks in its frustum, in
-chunks of bounded size. Frames render in `workers` processes; an interrupted run resumes at the
+chunks of bounded size, tested in threads (one per core, up to 8). Frames render in `workers` processes; an interrupted run resumes at the
 frames it had not written, and a sequence whose inputs did not change (a video added later) is kept.
 
 With `density: dense`, pixels without a visible point take the occlusion surface's depth where the
@@ -41,7 +41,7 @@ from rdc.executor import Setup
 from rdc.geometry.camera import CameraModel
 from rdc.geometry.dense_depth import local_spacing, nearest_point_per_pixel, normals_and_noise, supported_surface
 from rdc.geometry.frustum import (PROJECTED_MODELS, PointBlocks, count_into, nearest_into, points_in_view,
-                                  unoccluded, visible_in_view)
+                                  unoccluded, visible_in_slices)
 from rdc.io.scan_poses import ScanPoses
 from rdc.io.pointcloud import ground_truth_cloud_dir, read_point_cloud
 from rdc.step import Context, Step, unit_key
@@ -144,24 +144,23 @@ class FrameRenderer:
         return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
     def _visible_parts(self, camera, cam_from_world, occlusion):
+        """Per chunk of the frustum's blocks: index, flat pixel index and depth of the points the
+        occlusion geometry does not hide."""
         _, _, radius2, x_bounds, y_bounds = self._camera_rays(camera)
-        blocks = self.blocks.visible(cam_from_world, x_bounds, y_bounds, MIN_DEPTH_M)
-        for part in self.blocks.chunks(blocks):
-            index, flat, z = self._visible_points(self.blocks.xyz[part], camera, cam_from_world, occlusion, radius2)
-            yield index + part.start, flat, z
-
-    def _visible_points(self, xyz, camera, cam_from_world, occlusion, radius2):
-        """Index, flat pixel index and depth of the points of `xyz` the occlusion geometry does not hide."""
+        chunks = self.blocks.chunks(self.blocks.visible(cam_from_world, x_bounds, y_bounds, MIN_DEPTH_M))
         rotation = np.ascontiguousarray(cam_from_world[:, :3], np.float64)
         translation = np.ascontiguousarray(cam_from_world[:, 3], np.float64)
         occlusion = np.ascontiguousarray(occlusion, np.float32)
         if camera.model in PROJECTED_MODELS:  # one pass: the same points, pixels and depths as below
-            return visible_in_view(xyz, rotation, translation, MIN_DEPTH_M, radius2, PROJECTED_MODELS[camera.model],
-                                   np.asarray(camera.params, np.float64), occlusion, self.threshold,
-                                   self.keep_without_occluder)
-        index, points = points_in_view(xyz, rotation, translation, MIN_DEPTH_M, radius2)
-        return unoccluded(camera.project(points), points[:, 2], index, occlusion, self.threshold,
-                          self.keep_without_occluder)
+            yield from visible_in_slices(self.blocks.xyz, list(chunks), rotation, translation, MIN_DEPTH_M, radius2,
+                                         PROJECTED_MODELS[camera.model], np.asarray(camera.params, np.float64),
+                                         occlusion, self.threshold, self.keep_without_occluder)
+            return
+        for part in chunks:
+            index, points = points_in_view(self.blocks.xyz[part], rotation, translation, MIN_DEPTH_M, radius2)
+            index, flat, z = unoccluded(camera.project(points), points[:, 2], index, occlusion, self.threshold,
+                                        self.keep_without_occluder)
+            yield index + part.start, flat, z
 
     def behind_visible_points(self, depth: np.ndarray) -> np.ndarray:
         """Ground truth just behind a visible foreground point of a neighbouring pixel: the gap
