@@ -70,6 +70,10 @@ COST = {
     "register_bytes_per_point": 232.0,  # its peak (20M points 5.6 GB since its views read the scan through an
                                         # index of blocks, a copy of the points and their order; 4.0 GB before)
     "register_photos_bytes": 0.45e9,    # its photos' renders and features (the small scene's step: 0.97 GB)
+    "render_bytes_per_point": 135.0,    # render_depth: the cloud read and sorted into blocks, then the kept points
+                                        # beside the occlusion mesh's ray-casting index (fitted: the large preset's
+                                        # 19.6M points 3.59 GB, the small scene's 0.2M 1.01 GB)
+    "render_libraries_bytes": 0.45e9,   # ... open3d's and numba's code and the first frame's arrays
     "mesh_base_bytes_per_point": 280.0,  # occlusion mesh: points, rays, normals of the whole mesh input
     "mesh_cut_bytes_per_point": 3000.0,  # Delaunay + graph cut of a tile, per tile point (1.23M points in one
                                          # 4.47 GB, 6.74M points in tiles of <= 0.93M 5.22 GB)
@@ -314,6 +318,7 @@ def estimate(clouds: list[dict], groups: list[dict], videos: list[dict], config:
     steps_gb = {name: (COST["process_bytes"] + data) / GB for name, data in {
         "prepare_lidar": cloud_points * COST["memory_bytes_per_cloud_point"],
         "register_lidar": cloud_points * COST["register_bytes_per_point"] + COST["register_photos_bytes"],
+        "render_depth": cloud_points * COST["render_bytes_per_point"] + COST["render_libraries_bytes"],
         "occlusion_mesh": _mesh_bytes(mesh_points, config.get("occlusion_mesh", {}))}.items()}
     memory = max(steps_gb.values()) * GB
     cores = os.cpu_count() or 1

@@ -106,6 +106,7 @@ def test_the_one_pass_projection_is_colmaps_to_the_last_bit(model, params, monke
         assert len(slow[0]) > 10_000 and all(np.array_equal(a, b) for a, b in zip(slow, fast))
         # in threads, over two slices cut into pieces of 50,000 points, joined in order: the same arrays
         monkeypatch.setattr(frustum, "PIECE_POINTS", 50_000)
+        monkeypatch.setattr(frustum, "MIN_THREADED_POINTS", 0)
         parts = list(visible_in_slices(xyz, [slice(0, 120_000), slice(120_000, 300_000)], rotation, translation,
                                        0.05, 0.9, PROJECTED_MODELS[model], np.asarray(params, float), occlusion,
                                        0.01, keep, threads=3))

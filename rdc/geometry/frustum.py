@@ -208,9 +208,9 @@ def visible_in_slices(xyz, slices, rotation, translation, min_depth, radius2, ki
                       keep_without_occluder, threads: int | None = None):
     """visible_in_view over `slices` of `xyz` (a frame's chunks of blocks), cut into pieces of at
     most PIECE_POINTS, `threads` pieces at a time (it releases the GIL): per piece, in order, (index
-    into xyz, flat pixel, depth), the same arrays as one call per slice. Threads, not numba's parallel
-    loops: frames render in forked processes, and GNU OpenMP (numba's threading layer here) aborts a
-    forked child that uses it."""
+    into xyz, flat pixel, depth), the same arrays as one call per slice (in one thread where few points
+    are in view). Threads, not numba's parallel loops: frames render in forked processes, and GNU
+    OpenMP (numba's threading layer here) aborts a forked child that uses it."""
     pieces = [slice(start, min(start + PIECE_POINTS, part.stop))
               for part in slices for start in range(part.start, part.stop, PIECE_POINTS)]
 
@@ -220,7 +220,7 @@ def visible_in_slices(xyz, slices, rotation, translation, min_depth, radius2, ki
         return index + piece.start, flat, depth
 
     threads = min(threads or os.cpu_count() or 1, MAX_THREADS, len(pieces))
-    if threads <= 1:
+    if threads <= 1 or sum(piece.stop - piece.start for piece in pieces) < MIN_THREADED_POINTS:
         yield from map(visible, pieces)
         return
     with ThreadPoolExecutor(threads) as pool:
@@ -235,6 +235,7 @@ def visible_in_slices(xyz, slices, rotation, translation, min_depth, radius2, ki
 
 PIECE_POINTS = 500_000
 MAX_THREADS = 8
+MIN_THREADED_POINTS = 400_000  # fewer in view: the threads cost more than they save (the small scene: 0.7x)
 
 
 @numba.njit(cache=True, nogil=True)
