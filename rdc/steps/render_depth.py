@@ -10,8 +10,9 @@ z <= occlusion z + `occlusion_depth_threshold_m`, the nearest per pixel; inf whe
 A first pass counts the frames that see each point unoccluded; points fewer than `min_views` frames
 see give no ground truth (one frame alone often sees a point through a gap of the occlusion mesh).
 The cloud is sorted into blocks: a frame only projects the points of the blocks in its frustum, in
-chunks of bounded size, tested in threads (one per core, up to 8). Frames render in `workers` processes; an interrupted run resumes at the
-frames it had not written, and a sequence whose inputs did not change (a video added later) is kept.
+chunks of bounded size, tested in threads (one per core, up to 8). Frames render in `workers`
+processes; an interrupted run resumes at the frames it had not written, and a sequence whose inputs
+did not change (a video added later) is kept.
 
 With `density: dense`, pixels without a visible point take the occlusion surface's depth where the
 points support it (rdc.geometry.dense_depth), and `depth/<sequence>/measured/<frame>.png` (255: a
@@ -144,8 +145,8 @@ class FrameRenderer:
         return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
     def _visible_parts(self, camera, cam_from_world, occlusion):
-        """Per chunk of the frustum's blocks: index, flat pixel index and depth of the points the
-        occlusion geometry does not hide."""
+        """Per piece of the frustum's blocks, in order: index, flat pixel index and depth of the
+        points the occlusion geometry does not hide."""
         _, _, radius2, x_bounds, y_bounds = self._camera_rays(camera)
         chunks = self.blocks.chunks(self.blocks.visible(cam_from_world, x_bounds, y_bounds, MIN_DEPTH_M))
         rotation = np.ascontiguousarray(cam_from_world[:, :3], np.float64)
