@@ -8,7 +8,8 @@ into the workspace themselves, atomically, so that a lost task only costs its ow
 interrupted run resumes at the units not written; what `work` returns comes back to the caller
 (small things only: figures, indices).
 
-- `local` (default): the units run in this process, or in `workers` forked processes.
+- `local` (default): the units run in this process, or in `workers` forked processes (a worker lost,
+  killed for memory say, stops the map with one line).
 - `dask`: the units are tasks of a dask.distributed cluster: `address` names a running scheduler
   (tcp://host:8786); without one, a LocalCluster of `workers` processes is started for the run. The
   workspace must be on a file system every worker sees (NFS, a shared volume). The setup's
@@ -21,6 +22,8 @@ import itertools
 import logging
 import multiprocessing
 import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Iterator
 
@@ -89,6 +92,18 @@ def _pool_init(setup: Setup | None) -> None:
     _state(setup)
 
 
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """The pool's units not started cancelled and its workers ended now (an error or Ctrl-C while
+    units still run: the run stops at once, as multiprocessing.Pool's terminate did)."""
+    processes = list((pool._processes or {}).values())  # noqa: SLF001 (no public way to end them)
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join()
+
+
 def _pool_unit(args):
     """A forked worker's unit: the state its initializer built (the setup itself is not sent again)."""
     work, unit = args
@@ -117,10 +132,17 @@ class LocalExecutor:
                 _forget_state()
             return
         # fork: the setup's arguments (a cloud of millions of points) are inherited, not pickled
-        pool = multiprocessing.get_context("fork").Pool(count, _pool_init, (setup,))
-        with pool:
-            mapper = pool.imap if ordered else pool.imap_unordered
-            yield from mapper(_pool_unit, [(work, unit) for unit in units])
+        pool = ProcessPoolExecutor(count, mp_context=multiprocessing.get_context("fork"), initializer=_pool_init,
+                                   initargs=(setup,))
+        try:
+            futures = [pool.submit(_pool_unit, (work, unit)) for unit in units]
+            for future in futures if ordered else as_completed(futures):
+                yield future.result()
+        except BrokenProcessPool as error:  # multiprocessing.Pool would wait for the lost unit forever
+            raise UserError(f"a worker process died in {getattr(work, '__name__', 'a unit')} (out of memory, killed, "
+                            "or a native library aborted it): rerun with workers: 1 or with more memory") from error
+        finally:
+            _stop(pool)
 
     def close(self) -> None:
         pass

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +114,24 @@ def test_a_unit_whose_workers_keep_dying_is_one_line():
             list(executor.map(_die, [0]))
     finally:
         executor.close()
+
+
+def test_a_local_worker_that_dies_is_one_line_not_a_wait():
+    """A forked worker lost (out of memory, killed, a native library's abort) stops the map with one
+    line naming the work; multiprocessing.Pool, used before, waited for its unit forever."""
+    outcome = {}
+
+    def consume():
+        try:
+            list(LocalExecutor().map(_die, range(4), workers=2))
+        except UserError as error:
+            outcome["error"] = str(error)
+
+    thread = threading.Thread(target=consume, daemon=True)
+    thread.start()
+    thread.join(120)
+    assert not thread.is_alive(), "the map still waits for the lost unit"
+    assert "a worker process died in _die" in outcome["error"] and "\n" not in outcome["error"]
 
 
 def test_executor_flag_and_config_errors():
