@@ -1,4 +1,5 @@
 import logging
+import shutil
 from pathlib import Path
 
 import pytest
@@ -52,6 +53,18 @@ def synth_small_no_gps(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth_small_no_gps")
     generate(out, preset="small", seed=3, gps=False)
     return out
+
+
+@pytest.fixture(scope="module")
+def module_folder(request, tmp_path_factory):
+    """A folder for a module's fixtures, removed when the module's tests are done unless one of them
+    failed. Kept, the quick suite's folders come to about 6 GB, more than a CI machine once had free
+    (pyproject.toml's tmp_path_retention_policy does the same for each test's tmp_path)."""
+    failed_before = request.session.testsfailed
+    folder = tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1])
+    yield folder
+    if request.session.testsfailed == failed_before:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @pytest.fixture

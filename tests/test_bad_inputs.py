@@ -28,9 +28,9 @@ PHOTO = "input/Pictures/dslr/IMG_0003.jpg"
 
 # --- the scene and its copies -------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def template(synth_small, tmp_path_factory):
+def template(synth_small, module_folder):
     """The session's small scene with a scan of 20k points, ingested (prepare_* done)."""
-    root = tmp_path_factory.mktemp("bad_inputs")
+    root = module_folder / "bad_inputs"
     shutil.copytree(synth_small / "input", root / "input", ignore=shutil.ignore_patterns("*.las"))
     scan = laspy.read(synth_small / "input" / "Lidar" / "scan.las")
     scan.points = scan.points[np.arange(0, len(scan.points), 10)]  # every dimension kept (colours, times)
@@ -468,10 +468,10 @@ def test_eval_corrupt_npy(tiny_dataset, tmp_path, capsys):
 
 # --- the export: staging, a full disk, an unexpected failure -------------------------------------------------
 @pytest.fixture(scope="module")
-def exported_copy(synth_small_rendered, tmp_path_factory):
+def exported_copy(synth_small_rendered, module_folder):
     """The session's rendered workspace (hard links: every step replaces files, none edits one in place)
     with a first complete export in its own output folder."""
-    root = tmp_path_factory.mktemp("bad_export")
+    root = module_folder / "bad_export"
     shutil.copytree(synth_small_rendered["workspace"], root / "workspace", copy_function=os.link,
                     ignore=shutil.ignore_patterns("logs", ".tmp-*", ".resume"))
     config = yaml.safe_load(Path(synth_small_rendered["_config_path"]).read_text())

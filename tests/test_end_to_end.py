@@ -18,10 +18,10 @@ from truth_poses import true_poses
 
 
 @pytest.fixture(scope="module")
-def scene_copy(synth_small_rendered, synth_small, tmp_path_factory):
+def scene_copy(synth_small_rendered, synth_small, module_folder):
     """A private copy of the rendered small scene (the shared one is read-only)."""
     Pipeline(synth_small_rendered).run()  # export and eval_subset too
-    target = tmp_path_factory.mktemp("scene_copy") / "scene"
+    target = module_folder / "scene"
     shutil.copytree(synth_small, target, symlinks=True)
     return target
 

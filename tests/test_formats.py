@@ -24,10 +24,10 @@ VIDEOS = ("flight_orbit", "flight_pass")  # flight_pass: OPENCV distortion
 
 
 @pytest.fixture(scope="module")
-def exported(synth_small_rendered, tmp_path_factory):
+def exported(synth_small_rendered, module_folder):
     """The session's rendered workspace (hard links: every step replaces files, none edits one in
     place) exported with every format into its own output folder."""
-    root = tmp_path_factory.mktemp("formats")
+    root = module_folder
     shutil.copytree(synth_small_rendered["workspace"], root / "workspace", copy_function=os.link,
                     ignore=shutil.ignore_patterns("logs", ".tmp-*", ".resume"))
     config = yaml.safe_load(Path(synth_small_rendered["_config_path"]).read_text())

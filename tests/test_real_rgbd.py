@@ -24,11 +24,11 @@ from rdc.pipeline import Pipeline
 
 
 @pytest.fixture(scope="module")
-def icl_run(tmp_path_factory):
+def icl_run(module_folder):
     shared = Path(__file__).resolve().parents[2] / "shared" / "data" / "icl-nuim-5"
     if not shared.is_dir():
         pytest.skip(f"shared real data not found at {shared}")
-    root = tmp_path_factory.mktemp("icl")
+    root = module_folder
     truth = build_icl_scene(shared, root)
     Pipeline(load_config(root / "scene.yaml")).run()
     return root, truth, shared

@@ -30,10 +30,10 @@ FLOOR = 0.0042
 
 
 @pytest.fixture(scope="module")
-def tum_run(tmp_path_factory):
+def tum_run(module_folder):
     if not SHARED.is_dir():
         pytest.skip(f"shared real data not found at {SHARED}")
-    root = tmp_path_factory.mktemp("tum")
+    root = module_folder
     truth = build_tum_scene(SHARED, root)
     Pipeline(load_config(root / "scene.yaml")).run()
     return root, truth

@@ -64,10 +64,10 @@ def run_pipeline(config_path: Path):
 
 
 @pytest.fixture(scope="module")
-def photos_only(synth_small_no_gps, tmp_path_factory):
+def photos_only(synth_small_no_gps, module_folder):
     """(scene folder, log records of its first full run, without any metric reference). The tests
     below rerun it with other configs in file order: those reading the first run's output come first."""
-    scene = tmp_path_factory.mktemp("photos_only") / "scene"
+    scene = module_folder / "scene"
     shutil.copytree(synth_small_no_gps, scene, ignore=shutil.ignore_patterns("Videos", "Lidar"))  # photos only
     config = yaml.safe_load((scene / "scene.yaml").read_text())
     (scene / "scene.yaml").write_text(yaml.safe_dump({**config, "lidar": "none"}, sort_keys=False))
