@@ -190,9 +190,9 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
                       f"{back_angle:.3f} deg from its pose posed from the reference; {center_mm:.1f} mm, "
                       f"{angle:.3f} deg from its depth's registration ({posed.held_out_agree:.0%} of the held-out "
                       f"correspondences within 3 px, {posed.start_agree:.0%} at the moved pose)")
-            # measured 0.3-2.2 mm, 0.01-0.08 deg over 12 random moves of frames 4 and 5 (#25 asks 2 mm and 0.05 deg:
-            # frame 4 within it, frame 5 not always); before the wide first window, 3 of those 12 found no pose
-            assert back_mm < 3 and back_angle < 0.1
+            # the last fit on 8 renders (image_poses.POOLED_RENDERS): 0.9-1.8 mm and 0.02-0.05 deg at most over 15
+            # moves of frames 4 and 5, where one render left up to 10 mm and 0.25 deg (#25 asks 2 mm and 0.05 deg)
+            assert back_mm < 2 and back_angle < 0.05
             assert center_mm < 10 and angle < 0.3  # measured 4.5-7.5 mm, 0.13-0.22 deg (the similarity: 6.9-7.4)
             posed_from_moves.append((posed, center_mm, angle))
         posed, center_mm, angle = posed_from_moves[0]

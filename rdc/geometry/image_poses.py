@@ -112,15 +112,15 @@ def _lift(winner, xyz, rotation, translation, rays, ij, half_px):
 
 
 def correspondences(photo: its.Photo, scan: tuple, rendered: tuple, window_px: float):
-    """(points2D (M, 2) of the photo, points3D (M, 3) of the scan) from a render's features
-    (its.render_and_sift), matched with the photo's within `window_px`."""
+    """(points2D (M, 2) of the photo, points3D (M, 3) of the scan, the photo features' indices (M,))
+    from a render's features (its.render_and_sift), matched with the photo's within `window_px`."""
     view, keypoints, descriptors = rendered
     pairs = its.match_near(photo.keypoints, photo.descriptors, keypoints, descriptors, window_px)
     if not len(pairs):
-        return np.zeros((0, 2)), np.zeros((0, 3))
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, int)
     xyz, _, spacing_m = scan
     points3D, lifted = lift_to_surface(view, xyz, keypoints[pairs[:, 1]], lift_window_px(view, photo.camera, spacing_m))
-    return photo.keypoints[pairs[:, 0]][lifted], points3D
+    return photo.keypoints[pairs[:, 0]][lifted], points3D, pairs[:, 0][lifted]
 
 
 def lift_window_px(view: ScanView, camera, spacing_m: float) -> int:
@@ -133,10 +133,51 @@ def lift_window_px(view: ScanView, camera, spacing_m: float) -> int:
 
 def _fit_in_window(photo: its.Photo, scan: tuple, rendered: tuple, window_px: float, options: dict):
     """(points2D, points3D, the fitted four fifths' mask, pose or None, its inliers among them)."""
-    points2D, points3D = correspondences(photo, scan, rendered, window_px)
+    points2D, points3D, _ = correspondences(photo, scan, rendered, window_px)
     fit = np.arange(len(points2D)) % HELD_OUT_EVERY != 0
     fitted, inliers = its.pose_from_correspondences(points2D[fit], points3D[fit], photo.camera,
                                                     options["pnp_max_error_px"], options["min_inliers"])
+    return points2D, points3D, fit, fitted, inliers
+
+
+# A pose fitted against the scan, where it is taken over the similarity's, is fitted once more on the
+# correspondences of several renders of the scan at that pose, each turned
+# about the camera's centre by a fraction of a pixel: one render's features carry its rasterization's
+# error, the same over much of the image. On ICL-NUIM (a photo moved 5 cm / 1 deg, 15 starts each for
+# two frames) one render left the photo up to 10 mm and 0.25 deg (median 1.1-1.6 mm) from where it
+# ends posed from its registered pose; 8 renders, 0.9-1.8 mm and 0.02-0.05 deg at most. The held-out
+# features of the first render are kept out of every render's share: they stay evidence the pose was
+# not fitted on.
+POOLED_RENDERS = 8
+POOLED_TURN_PX = 0.2
+
+
+def _turns(camera, count: int) -> list[np.ndarray]:
+    """`count` rotations of a camera about its centre, each moving its image by about POOLED_TURN_PX."""
+    angle = POOLED_TURN_PX / float(camera.calibration_matrix()[0, 0])
+    axes = np.random.default_rng(0).normal(size=(count, 3))
+    return [Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix() for axis in axes]
+
+
+def _pooled_fit(photo: its.Photo, scan: tuple, pose: np.ndarray, window_px: float, options: dict, renders: int):
+    """_fit_in_window's tuple for the render at `pose`, its pose fitted on the correspondences of
+    `renders` renders around it; None where that fit finds no pose."""
+    points2D, points3D, features = correspondences(photo, scan, its.render_and_sift(photo.camera, *scan, pose),
+                                                   window_px)
+    fit = np.arange(len(points2D)) % HELD_OUT_EVERY != 0
+    pooled2D, pooled3D = [points2D[fit]], [points3D[fit]]
+    for turn in _turns(photo.camera, renders - 1):
+        turned = np.hstack([turn @ pose[:, :3], turn @ pose[:, 3:]])
+        more2D, more3D, more = correspondences(photo, scan, its.render_and_sift(photo.camera, *scan, turned), window_px)
+        kept = ~np.isin(more, features[~fit])
+        pooled2D.append(more2D[kept])
+        pooled3D.append(more3D[kept])
+    threshold = options["pnp_max_error_px"]
+    fitted, _ = its.pose_from_correspondences(np.vstack(pooled2D), np.vstack(pooled3D), photo.camera, threshold,
+                                              options["min_inliers"])
+    if fitted is None:
+        return None
+    inliers = its.reprojection_px(photo.camera, fitted, points2D[fit], points3D[fit]) <= threshold
     return points2D, points3D, fit, fitted, inliers
 
 
@@ -171,10 +212,19 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
     threshold = options["pnp_max_error_px"]
     fitted_errors = its.reprojection_px(photo.camera, pose, points2D[held], points3D[held])
     start_errors = its.reprojection_px(photo.camera, start, points2D[held], points3D[held])
-    fit_share = fit_inliers / max(int((~held).sum()), 1)
     significance = move_significance(photo.camera, pose, start, inlier2D, inlier3D)
     from_scan = start_is_fitted or (clearly_better(fitted_errors, start_errors, threshold)
                                     and significance > SIGNIFICANT_MOVE)
+    renders = options.get("pooled_renders", POOLED_RENDERS)
+    pooled = _pooled_fit(photo, scan, pose, windows[-1], options, renders) if from_scan and renders > 1 else None
+    if pooled is not None and (~pooled[2]).sum() >= options["min_held_out"]:  # the pose taken: fitted on more renders
+        points2D, points3D, fit, pose, inliers = pooled
+        fit_inliers, held = int(inliers.sum()), ~fit
+        inlier2D, inlier3D = points2D[fit][inliers], points3D[fit][inliers]
+        fitted_errors = its.reprojection_px(photo.camera, pose, points2D[held], points3D[held])
+        start_errors = its.reprojection_px(photo.camera, start, points2D[held], points3D[held])
+        significance = move_significance(photo.camera, pose, start, inlier2D, inlier3D)
+    fit_share = fit_inliers / max(int((~held).sum()), 1)
     if not from_scan:
         pose, fitted_errors = start, start_errors  # the similarity's pose is as good
     agree = fitted_errors <= threshold
@@ -380,7 +430,8 @@ def image_options(section: dict) -> dict:
     """The posing and judging options of register_lidar's config section."""
     return {"pnp_max_error_px": section["pnp_max_error_px"], "min_inliers": section["verify_min_inliers"],
             "max_error_px": section["verify_max_error_px"], "min_photos": section["verify_min_photos"],
-            "min_share": section["verify_min_share"], "min_held_out": section["image_min_held_out"]}
+            "min_share": section["verify_min_share"], "min_held_out": section["image_min_held_out"],
+            "pooled_renders": section["image_pooled_renders"]}
 
 
 def refit_to_images(cam_from_model: dict, images: list[ImagePose], transform: np.ndarray) -> np.ndarray:
