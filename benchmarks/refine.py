@@ -1,6 +1,7 @@
 """Per-image refinement against the scan (rdc.geometry.image_poses.pose_image): seconds per image at
 640x480 and 1920x1080 against a 1M- and a 10M-point coloured scan, at N and 10N images, and the
-ratio t(10N) / t(N) (linear: about 10).
+ratio t(10N) / t(N) (linear: about 10), and the N first images' time again inside the 10N run (the
+10N views begin with the N views).
 
 The scan is a textured wall (a real photograph, scikit-image's, mapped onto a 12 x 8 m plane with
 some relief), the images are the scan rendered from poses 4-6 m in front of it, and each starts 3 cm
@@ -57,11 +58,10 @@ def views(count: int, seed: int = 1) -> list[np.ndarray]:
     return poses
 
 
-def time_images(scan, camera: CameraModel, poses: list[np.ndarray], folder) -> tuple[float, int]:
-    """(CPU seconds per image, images confirmed)."""
+def time_images(scan, camera: CameraModel, poses: list[np.ndarray], folder) -> tuple[list[float], int]:
+    """(CPU seconds of each image, images confirmed)."""
     xyz, rgb, spacing = scan
-    small, _ = its.scaled_camera(camera)
-    seconds, confirmed = 0.0, 0
+    seconds, confirmed = [], 0
     for k, pose in enumerate(poses):
         photo_path = folder / f"{camera.width}_{k}.png"
         view = render_scan(xyz, rgb, camera, pose, spacing)
@@ -71,8 +71,8 @@ def time_images(scan, camera: CameraModel, poses: list[np.ndarray], folder) -> t
         began = time.process_time()
         photo = its.load_photo(photo_path, photo_path.name, camera, start)
         confirmed += image_poses.pose_image(photo, scan, start, OPTIONS).status == "confirmed"
-        seconds += time.process_time() - began
-    return seconds / len(poses), confirmed
+        seconds.append(time.process_time() - began)
+    return seconds, confirmed
 
 
 def main() -> None:
@@ -88,12 +88,17 @@ def main() -> None:
             scan = textured_wall(int(millions * 1e6))
             for width, height in ((640, 480), (1920, 1080)):
                 camera = camera_of(width, height)
-                per_n, ok_n = time_images(scan, camera, views(args.images), Path(folder))
-                per_10n, ok_10n = time_images(scan, camera, views(10 * args.images), Path(folder))
-                print(f"{millions:g}M points, {width}x{height}: {per_n:.2f} CPU s per image at N = {args.images}, "
-                      f"{per_10n:.2f} at 10N = {10 * args.images}; t(10N) / t(N) = {10 * per_10n / per_n:.1f}; "
-                      f"confirmed {ok_n + ok_10n} of {11 * args.images}")
-
+                n = args.images
+                at_n, ok_n = time_images(scan, camera, views(n), Path(folder))
+                at_10n, ok_10n = time_images(scan, camera, views(10 * n), Path(folder))
+                per_n, per_10n = np.mean(at_n), np.mean(at_10n)
+                # the 10N views begin with the N views (one seed): the same images timed again in the 10N run
+                # tell a cost that grows with the count from later images that cost more
+                same = np.mean(at_10n[:n]) / per_n
+                print(f"{millions:g}M points, {width}x{height}: {per_n:.2f} CPU s per image at N = {n}, "
+                      f"{per_10n:.2f} at 10N = {10 * n}; t(10N) / t(N) = {10 * per_10n / per_n:.1f}; the N first "
+                      f"images {same:.2f}x their time at N, the 9N others {np.mean(at_10n[n:]) / per_n:.2f}x; "
+                      f"confirmed {ok_n + ok_10n} of {11 * n}")
 
 if __name__ == "__main__":
     main()
