@@ -5,7 +5,7 @@ ratio t(10N) / t(N) (linear: about 10), and the N first images' time again insid
 
 The scan is a textured wall (a real photograph, scikit-image's, mapped onto a 12 x 8 m plane with
 some relief), the images are the scan rendered from poses 4-6 m in front of it, and each starts 3 cm
-and 0.3 deg off. Run: python benchmarks/refine.py [--sizes 1,10] [--images 2]
+and 0.3 deg off. Run: python benchmarks/refine.py [--sizes 1,10] [--images 2] [--pooled-renders 8]
 """
 
 from __future__ import annotations
@@ -82,7 +82,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1,10", help="scan sizes in millions of points")
     parser.add_argument("--images", type=int, default=2, help="N (10N is also timed)")
+    parser.add_argument("--pooled-renders", type=int, default=1, help="register_lidar.image_pooled_renders")
     args = parser.parse_args()
+    OPTIONS["pooled_renders"] = args.pooled_renders
     with tempfile.TemporaryDirectory() as folder:
         for millions in [float(s) for s in args.sizes.split(",")]:
             scan = textured_wall(int(millions * 1e6))

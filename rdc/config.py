@@ -179,10 +179,13 @@ SCHEMA: dict[str, Any] = {
                                   "(pose_weak_frames)", min=0),
         "image_min_held_out": _opt(5, int, "held-out correspondences (never fitted) an image needs to be "
                                    "confirmed against the scan", min=1),
-        "image_pooled_renders": _opt(8, int, "renders of the scan whose correspondences an image's pose against the "
-                                     "scan, where taken, is last fitted on, each turned a fifth of a pixel (their rasterization errors "
-                                     "average out: a pose within 2 mm and 0.05 deg wherever it starts, where one "
-                                     "render left up to 10 mm); 1: one render, about 4x faster", min=1),
+        "image_pooled_renders": _opt(1, int, "renders of the scan whose correspondences an image's pose against "
+                                     "the scan, where taken, is last fitted on, each turned a fifth of a pixel "
+                                     "(their rasterization errors average out: on a close indoor scan, 8 bring a "
+                                     "pose within 2 mm and 0.05 deg wherever it starts, where one render left up "
+                                     "to 23 mm; about 4x slower). 1: one render; more is not yet the default: on "
+                                     "the small scene's sparse scan a drone frame posed alone came out 25-35 mm "
+                                     "or 80 mm off in two runs, 31-44 mm with one", min=1),
         "image_workers": _opt(1, int, "images posed against the scan in parallel processes (0: one per core; "
                               "each image's poses are the same whatever the count)", min=0),
         "joint_adjustment": _opt(True, bool, "after each image is posed on its own, adjust the confirmed images "

@@ -163,6 +163,7 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
     cloud = read_point_cloud(ws / "lidar" / "cloud.ply")
     scan = (cloud.xyz, cloud.rgb, json.loads((ws / "lidar" / "summary.json").read_text())["median_spacing_m"])
     options = image_options({key: option.default for key, option in SCHEMA["register_lidar"].items()})
+    options["pooled_renders"] = 8  # register_lidar.image_pooled_renders: 8
     model = pycolmap.Reconstruction(str(ws / "georegistered" / "model"))
     images = json.loads((ws / "registration" / "image_poses.json").read_text())["images"]
     yaw = [Rotation.from_rotvec(np.radians(sign) * np.array([0.0, 1.0, 0.0])).as_matrix() for sign in (1, -1)]
@@ -190,8 +191,8 @@ def test_a_photo_moved_5_cm_and_1_deg_comes_back(icl_run, capsys):
                       f"{back_angle:.3f} deg from its pose posed from the reference; {center_mm:.1f} mm, "
                       f"{angle:.3f} deg from its depth's registration ({posed.held_out_agree:.0%} of the held-out "
                       f"correspondences within 3 px, {posed.start_agree:.0%} at the moved pose)")
-            # the last fit on 8 renders (image_poses.POOLED_RENDERS): 0.9-1.8 mm and 0.02-0.05 deg at most over 15
-            # moves of frames 4 and 5, where one render left up to 10 mm and 0.25 deg (#25 asks 2 mm and 0.05 deg)
+            # the last fit on 8 renders (image_pooled_renders: 8): 0.9-1.8 mm and 0.02-0.05 deg at most over 15
+            # moves of frames 4 and 5, where one render left up to 23 mm and 0.6 deg (#25 asks 2 mm and 0.05 deg)
             assert back_mm < 2 and back_angle < 0.05
             assert center_mm < 10 and angle < 0.3  # measured 4.5-7.5 mm, 0.13-0.22 deg (the similarity: 6.9-7.4)
             posed_from_moves.append((posed, center_mm, angle))

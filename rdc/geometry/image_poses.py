@@ -141,14 +141,14 @@ def _fit_in_window(photo: its.Photo, scan: tuple, rendered: tuple, window_px: fl
 
 
 # A pose fitted against the scan, where it is taken over the similarity's, is fitted once more on the
-# correspondences of several renders of the scan at that pose, each turned
-# about the camera's centre by a fraction of a pixel: one render's features carry its rasterization's
-# error, the same over much of the image. On ICL-NUIM (a photo moved 5 cm / 1 deg, 15 starts each for
-# two frames) one render left the photo up to 10 mm and 0.25 deg (median 1.1-1.6 mm) from where it
-# ends posed from its registered pose; 8 renders, 0.9-1.8 mm and 0.02-0.05 deg at most. The held-out
-# features of the first render are kept out of every render's share: they stay evidence the pose was
-# not fitted on.
-POOLED_RENDERS = 8
+# correspondences of several renders of the scan at that pose, each turned about the camera's centre by a
+# fraction of a pixel: one render's features carry its rasterization's error, the same over much of the
+# image. On ICL-NUIM (a photo moved 5 cm / 1 deg, two frames) one render left the photo up to 23 mm and
+# 0.6 deg (median 1.1-1.9 mm; 19 starts) from where it ends posed from its registered pose; 8 renders,
+# 0.9-1.8 mm and 0.02-0.05 deg at most (15 starts). The held-out features of the first render are kept out
+# of every render's share: they stay evidence the pose was not fitted on. One render by default
+# (register_lidar.image_pooled_renders): on the small scene's sparse scan a drone frame posed alone, a
+# problem where rotation trades for translation, came out 25-35 mm or 80 mm off in two runs with 8.
 POOLED_TURN_PX = 0.2
 
 
@@ -215,7 +215,7 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
     significance = move_significance(photo.camera, pose, start, inlier2D, inlier3D)
     from_scan = start_is_fitted or (clearly_better(fitted_errors, start_errors, threshold)
                                     and significance > SIGNIFICANT_MOVE)
-    renders = options.get("pooled_renders", POOLED_RENDERS)
+    renders = options.get("pooled_renders", 1)
     pooled = _pooled_fit(photo, scan, pose, windows[-1], options, renders) if from_scan and renders > 1 else None
     if pooled is not None and (~pooled[2]).sum() >= options["min_held_out"]:  # the pose taken: fitted on more renders
         points2D, points3D, fit, pose, inliers = pooled
