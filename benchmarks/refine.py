@@ -102,5 +102,6 @@ def main() -> None:
                       f"images {same:.2f}x their time at N, the 9N others {np.mean(at_10n[n:]) / per_n:.2f}x; "
                       f"confirmed {ok_n + ok_10n} of {11 * n}")
 
+
 if __name__ == "__main__":
     main()

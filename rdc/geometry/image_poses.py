@@ -210,9 +210,8 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
         return not_posed(photo.name, f"{held.sum()} held-out correspondences (need {options['min_held_out']})",
                          len(points2D), status="no evidence")
     threshold = options["pnp_max_error_px"]
-    fitted_errors = its.reprojection_px(photo.camera, pose, points2D[held], points3D[held])
-    start_errors = its.reprojection_px(photo.camera, start, points2D[held], points3D[held])
-    significance = move_significance(photo.camera, pose, start, inlier2D, inlier3D)
+    fitted_errors, start_errors, significance = _judged(photo.camera, pose, start, points2D[held], points3D[held],
+                                                        inlier2D, inlier3D)
     from_scan = start_is_fitted or (clearly_better(fitted_errors, start_errors, threshold)
                                     and significance > SIGNIFICANT_MOVE)
     renders = options.get("pooled_renders", 1)
@@ -221,9 +220,8 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
         points2D, points3D, fit, pose, inliers = pooled
         fit_inliers, held = int(inliers.sum()), ~fit
         inlier2D, inlier3D = points2D[fit][inliers], points3D[fit][inliers]
-        fitted_errors = its.reprojection_px(photo.camera, pose, points2D[held], points3D[held])
-        start_errors = its.reprojection_px(photo.camera, start, points2D[held], points3D[held])
-        significance = move_significance(photo.camera, pose, start, inlier2D, inlier3D)
+        fitted_errors, start_errors, significance = _judged(photo.camera, pose, start, points2D[held],
+                                                            points3D[held], inlier2D, inlier3D)
     fit_share = fit_inliers / max(int((~held).sum()), 1)
     if not from_scan:
         pose, fitted_errors = start, start_errors  # the similarity's pose is as good
@@ -241,6 +239,13 @@ def pose_image(photo: its.Photo, scan: tuple, start: np.ndarray, options: dict,
                      moved_m, moved_deg, "scan" if from_scan else "similarity",
                      float(agree.mean()), float((start_errors <= threshold).mean()), significance,
                      evidence=Evidence(photo.camera, inlier2D, inlier3D, points2D[held], points3D[held]))
+
+
+def _judged(camera, pose: np.ndarray, start: np.ndarray, held2D: np.ndarray, held3D: np.ndarray,
+            inlier2D: np.ndarray, inlier3D: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(the held-out correspondences' errors at `pose`, at `start`, the move's significance)."""
+    return (its.reprojection_px(camera, pose, held2D, held3D), its.reprojection_px(camera, start, held2D, held3D),
+            move_significance(camera, pose, start, inlier2D, inlier3D))
 
 
 # A pose fitted alone is taken over the similarity's only where the move between them is far beyond
