@@ -436,6 +436,41 @@ def load_config(path: str | Path) -> dict:
     return values
 
 
+_ABSENT = object()
+
+
+def changed_options(recorded: dict, config: dict, keys: tuple[str, ...]) -> list[str]:
+    """Dotted paths of the options under `keys` whose value in `config` differs from `recorded` (a
+    step manifest's "config"). An option the recorded run did not have (a newer rdc's) changes
+    nothing while it holds its default: upgrading must not rerun a finished workspace; one the
+    running code no longer has is ignored (its behaviour is the code's, as any other code change)."""
+    changes: list[str] = []
+    for key in keys:
+        current = json.loads(json.dumps(config.get(key), default=str))
+        _changes(SCHEMA.get(key), recorded.get(key, _ABSENT), current, key, changes)
+    return changes
+
+
+def _changes(spec: Any, old: Any, new: Any, path: str, out: list[str]) -> None:
+    if old is _ABSENT:
+        if not _holds_default(spec, new):
+            out.append(path)
+    elif isinstance(old, dict) and isinstance(new, dict):
+        section = spec if isinstance(spec, dict) else {}
+        for key, value in new.items():
+            _changes(section.get(key), old.get(key, _ABSENT), value, f"{path}.{key}", out)
+    elif old != new:
+        out.append(path)
+
+
+def _holds_default(spec: Any, value: Any) -> bool:
+    if isinstance(spec, Option):
+        return json.loads(json.dumps(spec.default, default=str)) == value
+    if isinstance(spec, dict) and isinstance(value, dict):
+        return all(_holds_default(spec.get(key), item) for key, item in value.items())
+    return False
+
+
 def section_hash(config: dict, keys: tuple[str, ...]) -> str:
     """Digest of the config values a step depends on (dotted top-level keys)."""
     chosen = {key: config.get(key) for key in keys}

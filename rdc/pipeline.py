@@ -13,7 +13,7 @@ from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
 
-from rdc.config import section_hash
+from rdc.config import changed_options, section_hash
 from rdc.executor import seed_random_generators
 from rdc.errors import UserError
 from rdc.log import human
@@ -112,9 +112,9 @@ class Pipeline:
         if manifest is None:
             return StepState(step, "pending")
         if manifest.get("config_hash") != section_hash(self.config, step.config_keys):
-            changed = [k for k in step.config_keys
-                       if manifest.get("config", {}).get(k) != _jsonable(self.config.get(k))]
-            return StepState(step, "stale", f"config changed: {', '.join(changed) or 'values'}")
+            changed = changed_options(manifest.get("config", {}), self.config, step.config_keys)
+            if changed:
+                return StepState(step, "stale", f"config changed: {', '.join(changed)}")
         partial = dict(step.partial_reads)
         whole = {a: s for a, s in self.producers(step).items() if a not in partial}
         for upstream in {s.name: s for s in whole.values()}.values():

@@ -8,6 +8,7 @@ import pytest
 
 from rdc.errors import UserError
 from rdc.pipeline import Pipeline
+from rdc.step import Step
 from toy_steps import TOY_STEPS, toy_config
 
 
@@ -43,13 +44,42 @@ def test_manifest_records_config_inputs_outputs_and_versions(root):
     assert double["upstream"] == {"count": manifest["run_id"]}
 
 
+def test_an_option_added_by_a_newer_rdc_at_its_default_keeps_a_finished_step_done(root):
+    """An upgrade adds `register_lidar.image_pooled_renders` (default 1) to a section a finished run
+    recorded without it: the step is not rerun (hours at the paper's scale) while the option holds its
+    default, is once the user sets it, and an option the code no longer has is ignored."""
+    from rdc.config import section_hash, validate
+
+    step = Step("count", "count the input numbers", TOY_STEPS[0].run, config_keys=("toy", "register_lidar"),
+                inputs=("numbers.txt",), writes=("count.txt",))
+    config = {**toy_config(root), "register_lidar": validate({}, root)["register_lidar"]}
+    Pipeline(config, [step]).run()
+    path = root / "ws" / ".rdc" / "count.json"
+    manifest = json.loads(path.read_text())
+    older = {**config, "register_lidar": {k: v for k, v in config["register_lidar"].items()
+                                          if k != "image_pooled_renders"}}
+    manifest["config"]["register_lidar"] = {**older["register_lidar"], "an_option_since_removed": 3}
+    manifest["config_hash"] = section_hash(older, step.config_keys)
+    path.write_text(json.dumps(manifest))
+    assert manifest["config_hash"] != section_hash(config, step.config_keys)
+    assert _states(Pipeline(config, [step]))["count"] == ("done", "")
+    assert Pipeline(config, [step]).run() == []
+
+    config["register_lidar"]["image_pooled_renders"] = 8
+    assert _states(Pipeline(config, [step]))["count"] == (
+        "stale", "config changed: register_lidar.image_pooled_renders")
+    config["register_lidar"]["image_pooled_renders"] = 1
+    config["toy"]["factor"] = 2
+    assert _states(Pipeline(config, [step]))["count"] == ("stale", "config changed: toy.factor")
+
+
 def test_config_change_makes_the_step_and_downstream_stale(root):
     Pipeline(toy_config(root), TOY_STEPS).run()
     config = toy_config(root)
     config["toy"]["factor"] = 10
     pipeline = Pipeline(config, TOY_STEPS)
     states = _states(pipeline)
-    assert states["count"] == ("stale", "config changed: toy")
+    assert states["count"] == ("stale", "config changed: toy.factor")
     assert states["double"] == ("stale", "upstream count is stale")
     assert pipeline.run() == ["count", "double", "report"]
     assert (root / "ws" / "report.txt").read_text() == "value=60\n"
