@@ -189,11 +189,14 @@ def _against_sensor(depth_m: np.ndarray, sensor_m: np.ndarray) -> tuple[float, f
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("left_out", [2, 6, 9])
+@pytest.mark.parametrize("left_out", [1, 2, 6, 8, 9])
 def test_each_frame_left_out_of_the_scan_in_turn(tmp_path, left_out, capsys):
     """The scan fused from the 8 other frames, the default run on the 9 photos: the frame left out
     gets GT within 0.1 points of its floor (rdc's GT rendered at its motion-capture pose, at its
-    depth's time), on half its sensor's pixels, ghosts under 0.5 %; every photo posed."""
+    depth's time), on half its sensor's pixels, ghosts under 0.5 %; every photo posed. Frame 1 is
+    the one the motion capture and rdc disagree on most (11-14 mm, 0.5-0.8 deg, whichever frame is
+    left out); left out, its GT at rdc's pose is 0.56 % off its own sensor depth where the scan at the
+    capture's pose is 0.76 %: the capture's pose is the worse of the two for that frame's depth."""
     if not SHARED.is_dir():
         pytest.skip(f"shared real data not found at {SHARED}")
     truth = build_tum_scene(SHARED, tmp_path, scan_frames=tuple(f for f in range(1, 10) if f != left_out))
