@@ -439,6 +439,11 @@ def load_config(path: str | Path) -> dict:
 _ABSENT = object()
 
 
+def jsonable(value: Any) -> Any:
+    """`value` as a step manifest records it (JSON types; paths and other objects as strings)."""
+    return json.loads(json.dumps(value, default=str))
+
+
 def changed_options(recorded: dict, config: dict, keys: tuple[str, ...]) -> list[str]:
     """Dotted paths of the options under `keys` whose value in `config` differs from `recorded` (a
     step manifest's "config"). An option the recorded run did not have (a newer rdc's) changes
@@ -446,8 +451,7 @@ def changed_options(recorded: dict, config: dict, keys: tuple[str, ...]) -> list
     running code no longer has is ignored (its behaviour is the code's, as any other code change)."""
     changes: list[str] = []
     for key in keys:
-        current = json.loads(json.dumps(config.get(key), default=str))
-        _changes(SCHEMA.get(key), recorded.get(key, _ABSENT), current, key, changes)
+        _changes(SCHEMA.get(key), recorded.get(key, _ABSENT), jsonable(config.get(key)), key, changes)
     return changes
 
 
@@ -465,7 +469,7 @@ def _changes(spec: Any, old: Any, new: Any, path: str, out: list[str]) -> None:
 
 def _holds_default(spec: Any, value: Any) -> bool:
     if isinstance(spec, Option):
-        return json.loads(json.dumps(spec.default, default=str)) == value
+        return jsonable(spec.default) == value
     if isinstance(spec, dict) and isinstance(value, dict):
         return all(_holds_default(spec.get(key), item) for key, item in value.items())
     return False

@@ -13,7 +13,7 @@ from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
 
-from rdc.config import changed_options, section_hash
+from rdc.config import changed_options, jsonable, section_hash
 from rdc.executor import seed_random_generators
 from rdc.errors import UserError
 from rdc.log import human
@@ -238,7 +238,7 @@ class Pipeline:
             "step": step.name,
             "run_id": uuid.uuid4().hex,
             "config_hash": section_hash(self.config, step.config_keys),
-            "config": {k: _jsonable(self.config.get(k)) for k in step.config_keys},
+            "config": {k: jsonable(self.config.get(k)) for k in step.config_keys},
             "inputs": inputs,
             "upstream": upstream,
             "outputs": [a for a in step.writes if ws.path(a).exists()],
@@ -283,9 +283,3 @@ def running_since(workspace: Workspace, step_name: str) -> str | None:
     except (OSError, ValueError):
         return None
     return since
-
-
-def _jsonable(value):
-    import json
-
-    return json.loads(json.dumps(value, default=str))
